@@ -1,0 +1,53 @@
+"""The Table 1 (top) experiment end to end through the `paco` CLI, its statistics and its error handling."""
+
+import csv
+
+import pytest
+
+from experiments import cli
+from experiments.stats import wilson_interval
+
+
+def test_wilson_interval_matches_known_values():
+    low, high = wilson_interval(0, 1000)
+    assert low == 0.0 and high == pytest.approx(0.003827, abs=2e-6)
+    low, high = wilson_interval(505, 1000)
+    assert (low, high) == (pytest.approx(0.4741, abs=1e-4), pytest.approx(0.5359, abs=1e-4))
+    with pytest.raises(ValueError, match="successes <= trials"):
+        wilson_interval(5, 4)
+
+
+def test_paco_run_contract_prints_and_writes_table1_top_with_zero_violations_for_the_full_shield(tmp_path, capsys):
+    assert cli.main(["run", "contract", "--n", "400", "--scale-n", "3000", "--sequences", "4", "--steps", "150",
+                     "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "Table 1 (top)" in printed and "| PaCo + Proj. |" in printed
+    for suffix in ("csv", "md", "tex"):
+        assert (tmp_path / f"table1_top.{suffix}").stat().st_size > 0
+    lines = (tmp_path / "table1_top.csv").read_text().splitlines()
+    provenance = {row[0]: row[1] for row in csv.reader(lines) if row[0].startswith("#")}
+    assert provenance["# seed"] == "2026" and provenance["# git"] and provenance["# device"]
+    rows = list(csv.DictReader([line for line in lines if not line.startswith("#")]))
+    by_condition = {row["Condition"]: row for row in rows}
+    assert list(by_condition) == ["No Proj.", "PaCo + Proj.", "PaCo w/o margin stage", "PaCo w/o tank",
+                                  "PaCo w/o gate", "PaCo + Proj., at scale", "PaCo + Proj., 150-step sequences"]
+    assert by_condition["PaCo + Proj., 150-step sequences"]["N"] == "600"
+    for label in ("PaCo + Proj.", "PaCo + Proj., at scale", "PaCo + Proj., 150-step sequences"):
+        assert by_condition[label]["Any viol. [95% CI]"].startswith("0.000 ["), by_condition[label]
+    assert float(by_condition["No Proj."]["Margin viol. [95% CI]"].split()[0]) > 0.05
+    assert float(by_condition["PaCo w/o tank"]["Tank viol."]) > 0
+    assert "\\begin{tabular}" in (tmp_path / "table1_top.tex").read_text()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "table9"], "unknown table 'table9'"),
+    (["run", "contract", "--n", "0"], "--n must be in [1, 10000000000]"),
+    (["run", "contract", "--seed", "-1"], "--seed must be in [0, 4294967295]"),
+    (["run", "contract", "--steps", "ten"], "--steps must be an integer"),
+    (["run", "contract", "--out", "/proc/no/such/folder"], "--out /proc/no/such/folder is not a writable folder"),
+])
+def test_bad_options_fail_before_any_work_naming_the_option(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
