@@ -139,3 +139,22 @@ def test_scanned_sequences_carrying_the_tank_keep_the_contract_and_storage_inequ
     assert (trace.candidate == CandidateKind.FRESH).mean() > 0.2
     assert (trace.beta < 1).sum() > 100
     assert not trace.terminated[:, -1].all()
+
+
+@pytest.mark.slow
+def test_theorem_1_holds_on_1e7_independent_samples():
+    from experiments.contract import run_independent
+
+    counts = run_independent(CONFIG, jax.random.key(11), 10_000_000, jnp.float32)
+    assert counts["n"] == 10_000_000 and counts["used"] > 2_000_000
+    assert counts["any"] == 0, counts
+
+
+@pytest.mark.gpu
+def test_theorem_1_holds_on_1e8_samples_on_the_accelerator():
+    if jax.default_backend() == "cpu":
+        pytest.skip("no accelerator visible to JAX")
+    from experiments.contract import run_independent
+
+    counts = run_independent(CONFIG, jax.random.key(12), 100_000_000, jnp.float32)
+    assert counts["n"] == 100_000_000 and counts["any"] == 0, counts
