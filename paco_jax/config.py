@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import numbers
 from typing import Tuple
 
 NUM_AXES = 6
@@ -75,7 +76,7 @@ class CandidateKind(enum.IntEnum):
 
 def _axes(value, name: str) -> Axes:
     """A scalar or 6 numbers -> a tuple of 6 floats (hashable, so the config stays static)."""
-    if isinstance(value, (int, float)):
+    if isinstance(value, numbers.Real):  # Python or NumPy scalar
         values = (float(value),) * NUM_AXES
     else:
         values = tuple(float(v) for v in value)
@@ -85,6 +86,11 @@ def _axes(value, name: str) -> Axes:
         if not math.isfinite(v):
             raise ValueError(f"ShieldConfig.{name}[{axis}] must be finite, got {v}")
     return values
+
+
+def _is_int(value) -> bool:
+    """An integer that is not a bool (True would otherwise pass as 1)."""
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 _AXIS_FIELDS = (
@@ -187,7 +193,7 @@ class ShieldConfig:
         scalar_fields = [f.name for f in dataclasses.fields(self) if f.name not in _AXIS_FIELDS]
         for name in scalar_fields:
             value = getattr(self, name)
-            if isinstance(value, float) and not math.isfinite(value):
+            if isinstance(value, numbers.Real) and not math.isfinite(value):
                 fail(name, "finite", value)
         for name in ("control_rate_hz", "service_timeout_s", "stale_proposal_s", "stale_wrench_s",
                      "stale_command_s", "stale_state_s", "impulse_window_s", "lateral_impulse_ns",
@@ -247,9 +253,9 @@ class ShieldConfig:
         for name in ("recovery_rate", "hold_rate"):
             if not 0 < getattr(self, name) <= 1:
                 fail(name, "in (0, 1]", getattr(self, name))
-        if not (isinstance(self.num_stages, int) and self.num_stages >= 1):
+        if not (_is_int(self.num_stages) and self.num_stages >= 1):
             fail("num_stages", "an integer >= 1", self.num_stages)
-        if not (isinstance(self.binding_lock_stage, int) and 0 <= self.binding_lock_stage <= self.num_stages):
+        if not (_is_int(self.binding_lock_stage) and 0 <= self.binding_lock_stage <= self.num_stages):
             fail("binding_lock_stage", f"an integer in [0, num_stages = {self.num_stages}]", self.binding_lock_stage)
         for name in ("enable_gate", "enable_box", "enable_margin", "enable_tank"):
             if not isinstance(getattr(self, name), bool):

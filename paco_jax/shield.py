@@ -11,7 +11,8 @@ Definitions the paper leaves open, fixed here:
 * Impulse is a leaky integral with time constant T = `impulse_window_s` (1 s):
   J_k = exp(-dt/T) J_{k-1} + |f_k| dt, integrated over valid wrench samples only. A constant |f| drives J
   to about |f| T, so 6 N s fires on a lateral load held near 6 N for a second or more.
-* Impact rate is |F_k - F_{k-1}| / dt over the three force axes, between consecutive valid samples.
+* Impact rate is |F_k - F_{k-1}| / dt over the three force axes, between consecutive samples that are both
+  valid: the first valid sample after an invalid one has no reference and fires no impact.
 * Switching envelopes (A3) are x_bar = |x_k| + position_pad and v_bar = |v_k| + velocity_pad, so A3 holds
   by construction for every finite state; a state beyond the configured limits stops the governor.
 
@@ -119,12 +120,16 @@ def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) 
     mass, damping = theta.mass, theta.damping
     jump = mass - theta_prev.mass
     short = margin(mass, damping, theta_prev.mass, dt_s) < 2 * d_margin
-    # Raise damping to d_margin + jump / (2 dt), within the box.
-    raised = jnp.minimum(_const(config.damping_max, dtype), jnp.maximum(damping, d_margin + jump / (2 * dt_s)))
+    # Raise damping to d_margin + jump / (2 dt), within the box. One ulp up: the rounded sum can fall below
+    # the exact value, which would leave the margin short and drop a mass jump that damping supports.
+    needed = jnp.nextafter(d_margin + jump / (2 * dt_s), _const(jnp.inf, dtype))
+    raised = jnp.minimum(_const(config.damping_max, dtype), jnp.maximum(damping, needed))
     damping = jnp.where(short, raised, damping)
     short = margin(mass, damping, theta_prev.mass, dt_s) < 2 * d_margin
-    # Then cut the positive mass jump to what the damping supports.
-    mass = jnp.where(short, theta_prev.mass + 2 * dt_s * (damping - d_margin), mass)
+    # Then cut the positive mass jump to what the damping supports, one ulp down (never below the previous
+    # mass): the rounded sum can land above the exact value, and the check below would then drop the whole jump.
+    supported = jnp.nextafter(theta_prev.mass + 2 * dt_s * (damping - d_margin), _const(-jnp.inf, dtype))
+    mass = jnp.where(short, jnp.maximum(theta_prev.mass, supported), mass)
     return drop_short_mass_jumps(config, Schedule(mass, damping, theta.stiffness), theta_prev, dt_s)
 
 
@@ -286,7 +291,7 @@ def governor_step(config: ShieldConfig, governor: GovernorState, wrench, wrench_
                               lateral_impulse=lateral_impulse.astype(dtype),
                               torque_impulse=torque_impulse.astype(dtype),
                               last_force=jnp.where(wrench_ok, force, governor.last_force),
-                              has_last_force=governor.has_last_force | wrench_ok)
+                              has_last_force=wrench_ok)
     return GovernorResult(new_state, mode, events, _mode_table(config, "scale", dtype)[mode])
 
 
