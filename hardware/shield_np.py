@@ -1,0 +1,682 @@
+"""The PaCo shield in numpy, for the robot: `paco_jax/shield.py` name for name, imports no JAX.
+
+Owns the numpy port of the shield (`shield_init`, `missing_proposal`, `margin`, `clip_to_box`,
+`drop_short_mass_jumps`, `project`, `active_storage`, `damping_credit`, `tank_update`, `recovery`,
+`governor_step`, `gate`, `state_valid`, `storage`, `fixed_parameter_residual`, `shield_step`). Each function
+has the semantics and, as far as numpy allows, the order of floating-point operations of its JAX twin, so
+that `tests/test_parity.py` and `tests/test_golden.py` can hold the two together field by field. It shares
+`paco_jax.config` and `paco_jax.types` (neither imports JAX) and must never import `jax`, not even through
+`paco_jax/__init__.py` (`tests/test_hardware_imports.py` checks). It does no I/O.
+
+Shapes and dtypes. Every function works on one sample, with per-axis quantities of shape (6,) and
+per-sample scalars as numpy scalars or 0-d arrays, and broadcasts over leading batch axes exactly as
+`jax.vmap` over axis 0 sees them: a per-sample scalar has the batch shape `(...)`, a per-axis vector
+`(..., 6)`. Float inputs must share the state's dtype; float32 in gives float32 out (numpy 2, NEP 50), int
+fields are int32 and bool fields bool, as `shield_init` and `missing_proposal` build them. On one sample a
+result may be a numpy scalar where JAX gives a 0-d array, and on a batch a field that does not depend on
+the batch (a constant) may come back unbroadcast; the values are the same.
+
+Differences from `paco_jax.shield`, all deliberate:
+
+* `default_dtype()` is float64 (numpy's), not float32: there is no `jax_enable_x64` here.
+* `shield_step(..., strict=True)` raises `ValueError` naming `ShieldInput.dt_s` and the limit when dt is
+  non-finite or <= 0 (the robot boundary of DESIGN.md). The default `strict=False` mirrors JAX exactly:
+  the governor stops (DT_INVALID) and the previous schedule is held. A dt longer than `stale_command_s`
+  and a non-finite `time_s` stop the governor in both modes, as in JAX.
+* `shield_step` evaluates under `np.errstate(all="ignore")`: non-finite arithmetic on adversarial inputs
+  gives IEEE results silently, as in JAX, whatever the caller's `np.seterr`. The other functions follow
+  the caller's `np.errstate`.
+* A governor state whose mode is not a `GovernorMode` (0..5; unreachable from `shield_init`) raises
+  `IndexError` on the per-mode tables, where JAX would clamp the index.
+
+Results agree with JAX to rounding, not bit for bit: XLA on CPU fuses a + b * c into one FMA, orders its
+sums differently, evaluates `exp` with its own polynomial and flushes subnormals to zero.
+
+Speed (one 250 Hz sample, one core; about 65 us a `shield_step` in float64 on a 2-core KVM Xeon). Constants
+live in a per-(config, dtype) cache; on one sample, per-sample selects pick a branch instead of calling
+`np.where`, bool logic stays in numpy bools (mixed numpy/Python operands take numpy's slow path), sums of
+products are one `np.vecdot`, and work whose result is not used or cannot change is skipped: the
+recovery map when the candidate is a proposal, the finite check of a proposal that did not arrive, the
+raise/cut/drop when no axis is margin-short, the beta multiply at beta = 1. Every shortcut gives the value
+the full computation gives; `tests/test_parity.py::test_one_sample_matches_the_batch` holds one sample to
+the batched path (which takes a shortcut only where it holds for the whole batch) bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from paco_jax.config import CandidateKind, GateReason, GovernorEvent, GovernorMode, ShieldConfig
+from paco_jax.types import (GovernorState, Proposal, ProposalCache, Schedule, ShieldInput, ShieldState,
+                            Trace)
+
+Array = np.ndarray
+
+_INF = math.inf
+_BOOLS = (bool, np.bool_)
+_FLOATS = (np.float32, np.float64)
+_TRUE, _FALSE = np.True_, np.False_
+_INT32 = np.int32
+_ZERO32 = _INT32(0)
+_STOP, _HOLD, _RETREAT, _IMPACT, _SOFT, _SAFE = (
+    _INT32(m) for m in (GovernorMode.STOP, GovernorMode.HOLD, GovernorMode.RETREAT, GovernorMode.IMPACT,
+                        GovernorMode.SOFT, GovernorMode.SAFE))
+_CANDIDATE_GOVERNOR, _CANDIDATE_FRESH, _CANDIDATE_LATCHED, _CANDIDATE_RECOVERY = (
+    _INT32(k) for k in (CandidateKind.GOVERNOR, CandidateKind.FRESH, CandidateKind.LATCHED,
+                        CandidateKind.RECOVERY))
+_MINUS_ONE = _INT32(-1)
+# Trace bits as int32 scalars (an IntFlag times a numpy bool would take numpy's slow mixed-type path).
+_EVENT = {flag.name: _INT32(flag) for flag in GovernorEvent if flag}
+_REASON = {flag.name: _INT32(flag) for flag in GateReason if flag}
+
+
+def default_dtype():
+    """float64: numpy's default (the JAX twin gives float32 unless `jax_enable_x64`)."""
+    return np.dtype(np.float64)
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+class _Constants:
+    """The config's numbers in one dtype: read-only (6,) arrays and numpy scalars, built once."""
+
+    _AXES = ("mass_min", "mass_max", "damping_min", "damping_max", "stiffness_min", "stiffness_max",
+             "position_limit", "velocity_limit", "position_pad", "velocity_pad", "recovery_mass",
+             "recovery_damping", "recovery_stiffness", "hold_mass", "hold_damping", "hold_stiffness")
+    _SCALARS = ("service_timeout_s", "stale_proposal_s", "stale_wrench_s", "stale_command_s", "stale_state_s",
+                "d_margin", "tank_min", "tank_max", "alpha", "soft_lateral_force_n", "hard_lateral_force_n",
+                "soft_torque_nm", "hard_torque_nm", "lateral_impulse_ns", "torque_impulse_nms",
+                "impact_rate_n_per_s", "impulse_window_s", "recovery_rate", "hold_rate", "dt_s")
+
+    def __init__(self, config: ShieldConfig, dtype):
+        scalar = dtype.type
+        for name in self._AXES:
+            value = np.asarray(getattr(config, name), dtype)
+            value.flags.writeable = False
+            setattr(self, name, value)
+        for name in self._SCALARS:
+            setattr(self, name, scalar(getattr(config, name)))
+        self.dtype = dtype
+        self.zero, self.one, self.inf = scalar(0), scalar(1), scalar(np.inf)
+        self.gate_off = np.bool_(not config.enable_gate)
+        self.two_d_margin = 2 * self.d_margin  # as JAX: 2 * _const(d_margin)
+        self.zeros6 = np.zeros(6, dtype)
+        self.zeros6.flags.writeable = False
+        self.scale_table = _table((1.0, config.soft_velocity_scale, config.impact_velocity_scale,
+                                   config.retreat_velocity_scale, 0.0, 0.0), dtype)
+        self.dwell_table = _table((0.0, config.soft_dwell_s, config.impact_dwell_s, config.retreat_dwell_s,
+                                   0.0, 0.0), dtype)
+
+
+def _table(values, dtype):
+    table = np.asarray(values, dtype)
+    table.flags.writeable = False
+    return table
+
+
+_CONSTANTS: dict = {}  # (id(config), dtype) -> (config, dtype, _Constants); the entry keeps its config alive
+_LAST = [(None, None, None)]  # the entry used last: one robot loop asks for the same one every sample
+
+
+def _constants(config: ShieldConfig, dtype) -> _Constants:
+    """Per-(config, dtype) constants. Keyed on identity (hashing the frozen config costs ~3 us a call)."""
+    entry = _LAST[0]
+    if entry[0] is config and entry[1] is dtype:
+        return entry[2]
+    key = (id(config), dtype)
+    entry = _CONSTANTS.get(key)
+    if entry is None or entry[0] is not config:
+        if len(_CONSTANTS) >= 64:
+            _CONSTANTS.clear()
+        entry = _CONSTANTS[key] = (config, dtype, _Constants(config, np.dtype(dtype)))
+    _LAST[0] = entry
+    return entry[2]
+
+
+def _where(condition, on_true, on_false):
+    """`np.where` for a per-sample value; on one sample (a bool) it picks a branch without allocating."""
+    kind = type(condition)
+    if kind is np.bool_ or kind is bool:
+        return on_true if condition else on_false
+    return np.where(condition, on_true, on_false)
+
+
+def _where_axes(condition, on_true, on_false):
+    """`np.where` of per-axis values under a per-sample condition (the condition gains the axis)."""
+    if type(condition) in _BOOLS:
+        return on_true if condition else on_false
+    return np.where(np.asarray(condition)[..., None], on_true, on_false)
+
+
+def _where_schedule(condition, on_true: Schedule, on_false: Schedule) -> Schedule:
+    if type(condition) in _BOOLS:
+        return on_true if condition else on_false
+    condition = np.asarray(condition)[..., None]
+    return Schedule(np.where(condition, on_true.mass, on_false.mass),
+                    np.where(condition, on_true.damping, on_false.damping),
+                    np.where(condition, on_true.stiffness, on_false.stiffness))
+
+
+def _column(value):
+    """A per-sample scalar that broadcasts against per-axis values: a batch (...) becomes (..., 1)."""
+    if isinstance(value, np.ndarray) and value.ndim:
+        return value[..., None]
+    return value
+
+
+def _cast(value, dtype):
+    """`jnp.asarray(value, dtype)`, a numpy scalar for one sample (no copy when it already is one)."""
+    return value if type(value) is dtype.type else np.asarray(value, dtype)[()]
+
+
+def _not(condition):
+    """Logical not, also right for a Python bool (where `~True == -2`); xor with np.True_ is the fast one."""
+    return condition ^ _TRUE
+
+
+def _minimum(a, b):
+    """`np.minimum` of per-sample values (NaN wins, a tie gives b); on two float scalars without a ufunc."""
+    if type(a) in _FLOATS and type(b) is type(a):
+        return a if a < b or a != a else b
+    return np.minimum(a, b)
+
+
+def _maximum(a, b):
+    """`np.maximum` of per-sample values, as `_minimum`."""
+    if type(a) in _FLOATS and type(b) is type(a):
+        return a if a > b or a != a else b
+    return np.maximum(a, b)
+
+
+def _axis(values, index):
+    """values[..., index]; on one sample a numpy scalar (fast scalar math) rather than a 0-d array."""
+    return values[..., index][()]
+
+
+def _finite(value):
+    """`np.isfinite` of a per-sample scalar: |x| < inf is False exactly for NaN and +-inf."""
+    return abs(value) < _INF
+
+
+def _all(values):
+    """all(values, axis=-1); on one sample `np.count_nonzero` is the fastest reduction numpy has."""
+    if values.ndim == 1:
+        return _TRUE if np.count_nonzero(values) == values.shape[0] else _FALSE
+    return np.logical_and.reduce(values, axis=-1)
+
+
+def _dot(a, b):
+    """sum(a * b, axis=-1) in one call (`np.vecdot`; a sum's order is unspecified in XLA as well)."""
+    return np.vecdot(a, b)
+
+
+def _schedule_finite(theta: Schedule):
+    return (_all(np.isfinite(theta.mass)) & _all(np.isfinite(theta.damping))
+            & _all(np.isfinite(theta.stiffness)))
+
+
+def _bit(condition, flag):
+    """`where(condition, int32(flag), 0)` for an int32 `flag` from `_EVENT` / `_REASON`."""
+    kind = type(condition)
+    if kind is np.bool_ or kind is bool:
+        return flag if condition else _ZERO32
+    return np.where(condition, flag, _ZERO32)
+
+
+# ----------------------------------------------------------------------------------------------- init
+
+def shield_init(config: ShieldConfig, dtype=None) -> ShieldState:
+    """Initial state: the recovery schedule applied, tank at E_0, no proposal cached, governor safe."""
+    dtype = np.dtype(dtype or default_dtype())
+    k = _constants(config, dtype)
+    theta = Schedule(k.recovery_mass.copy(), k.recovery_damping.copy(), k.recovery_stiffness.copy())
+    cache = ProposalCache(valid=np.False_, theta=theta, binding=_INT32(-1), stage=_INT32(0),
+                          recovery_cue=np.False_, issued_s=dtype.type(-np.inf), context_id=_INT32(-1),
+                          source_id=_INT32(-1))
+    governor = GovernorState(mode=_INT32(GovernorMode.SAFE), latch_remaining_s=k.zero, hold_elapsed_s=k.zero,
+                             lateral_impulse=k.zero, torque_impulse=k.zero, last_force=np.zeros(3, dtype),
+                             has_last_force=np.False_)
+    return ShieldState(theta=theta, tank_energy=dtype.type(config.tank_initial), stage=_INT32(0),
+                       binding=_INT32(-1), cache=cache, governor=governor, prev_position=np.zeros(6, dtype),
+                       prev_velocity=np.zeros(6, dtype), has_prev=np.False_, terminated=np.False_)
+
+
+def missing_proposal(dtype=None) -> Proposal:
+    """The proposal value for "nothing arrived this sample"."""
+    dtype = np.dtype(dtype or default_dtype())
+    nan6 = np.full(6, np.nan, dtype)
+    return Proposal(present=np.False_, binding=_INT32(-1), stage=_INT32(0), recovery_cue=np.False_,
+                    theta=Schedule(nan6, nan6.copy(), nan6.copy()), issued_s=dtype.type(np.nan),
+                    received_s=dtype.type(np.nan), context_id=_INT32(-1), binding_valid=np.False_,
+                    source_id=_INT32(-1))
+
+
+# --------------------------------------------------------------------------------------- projection
+
+def margin(mass, damping, prev_mass, dt_s):
+    """Sampled passivity margin rho_i = 2 D_i - (M_i - M_{k-1,i}) / dt of Eq. 3, per axis."""
+    return _margin(mass, damping, prev_mass, _column(dt_s))
+
+
+def _margin(mass, damping, prev_mass, dt):
+    """`margin` with dt already a column (`_column`)."""
+    return 2 * damping - (mass - prev_mass) / dt
+
+
+def clip_to_box(config: ShieldConfig, theta: Schedule) -> Schedule:
+    """Clip every entry of a schedule into Theta_box (maximum with the floor, then minimum, as `jnp.clip`)."""
+    k = _constants(config, theta.mass.dtype)
+    return Schedule(np.minimum(k.mass_max, np.maximum(k.mass_min, theta.mass)),
+                    np.minimum(k.damping_max, np.maximum(k.damping_min, theta.damping)),
+                    np.minimum(k.stiffness_max, np.maximum(k.stiffness_min, theta.stiffness)))
+
+
+def drop_short_mass_jumps(config: ShieldConfig, theta: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
+    """Where the margin, evaluated in floating point, is short, keep the previous mass (no jump).
+
+    Then rho = 2 D >= 2 d_margin holds exactly for any D in the box, so rounding never yields a violation.
+    """
+    return _drop_short_mass_jumps(_constants(config, theta.mass.dtype), theta, theta_prev, _column(dt_s))
+
+
+def _drop_short_mass_jumps(k: _Constants, theta: Schedule, theta_prev: Schedule, dt) -> Schedule:
+    """`drop_short_mass_jumps` with the constants and dt as a column."""
+    short = _margin(theta.mass, theta.damping, theta_prev.mass, dt) < k.two_d_margin
+    if not np.count_nonzero(short):  # nothing to drop (the common case; same result, one `where` less)
+        return theta
+    return Schedule(np.where(short, theta_prev.mass, theta.mass), theta.damping, theta.stiffness)
+
+
+def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
+    """Alg. 2: clip into the boxes, then per axis raise damping, then cut the positive mass jump.
+
+    `dt_s` must be positive and finite (the caller substitutes the nominal period for an invalid dt).
+    """
+    theta = clip_to_box(config, theta0) if config.enable_box else theta0
+    if not config.enable_margin:
+        return theta
+    k = _constants(config, theta_prev.mass.dtype)
+    d_margin, dt = k.d_margin, _column(dt_s)
+    mass, damping = theta.mass, theta.damping
+    short = _margin(mass, damping, theta_prev.mass, dt) < k.two_d_margin
+    if not np.count_nonzero(short):  # no axis short: the raise, the cut and the drop below change nothing
+        return theta
+    jump = mass - theta_prev.mass
+    # Raise damping to d_margin + jump / (2 dt), within the box. One ulp up: the rounded sum can fall below
+    # the exact value, which would leave the margin short and drop a mass jump that damping supports.
+    needed = np.nextafter(d_margin + jump / (2 * dt), k.inf)
+    raised = np.minimum(k.damping_max, np.maximum(damping, needed))
+    damping = np.where(short, raised, damping)
+    short = _margin(mass, damping, theta_prev.mass, dt) < k.two_d_margin
+    # Then cut the positive mass jump to what the damping supports, one ulp down (never below the previous
+    # mass): the rounded sum can land above the exact value, and the check below would then drop the whole jump.
+    supported = np.nextafter(theta_prev.mass + 2 * dt * (damping - d_margin), -k.inf)
+    mass = np.where(short, np.maximum(theta_prev.mass, supported), mass)
+    return _drop_short_mass_jumps(k, Schedule(mass, damping, theta.stiffness), theta_prev, dt)
+
+
+# --------------------------------------------------------------------------------------------- tank
+
+class TankResult(NamedTuple):
+    theta: Schedule  # theta_k = theta_{k-1} + beta (theta_pass - theta_{k-1})
+    tank_energy: Array  # E_k
+    beta: Array
+    tank_charge: Array  # A_k
+    damping_credit: Array  # P_{D,k}
+
+
+def active_storage(theta: Schedule, theta_prev: Schedule, position_envelope, velocity_envelope):
+    """A_k of Eq. 4: 1/2 sum [dM]_+ v_bar^2 + 1/2 sum [dK]_+ x_bar^2 (only positive changes charge)."""
+    mass_up = np.maximum(theta.mass - theta_prev.mass, 0.0)
+    stiffness_up = np.maximum(theta.stiffness - theta_prev.stiffness, 0.0)
+    return 0.5 * _dot(mass_up, velocity_envelope**2) + 0.5 * _dot(stiffness_up, position_envelope**2)
+
+
+def damping_credit(theta_prev: Schedule, velocity, dt_s):
+    """P_{D,k} = dt v^T D_{k-1} v: energy the held damping dissipated over the interval (>= 0)."""
+    return dt_s * _dot(theta_prev.damping, velocity**2)
+
+
+def tank_update(config: ShieldConfig, theta_pass: Schedule, theta_prev: Schedule, tank_energy, credit,
+                position_envelope, velocity_envelope) -> TankResult:
+    """Alg. 3: credit damping, charge active storage, scale the change by beta, update E.
+
+    With `enable_tank=False` the change is applied in full (beta = 1) and E is still booked, unclamped,
+    so the ablation shows how far the tank invariant would be broken.
+    """
+    k = _constants(config, tank_energy.dtype)
+    energy_pre = _minimum(k.tank_max, tank_energy + credit)
+    charge = active_storage(theta_pass, theta_prev, position_envelope, velocity_envelope)
+    if config.enable_tank:
+        available = _maximum(energy_pre - k.tank_min, k.zero)
+        positive = charge > 0
+        safe_charge = _where(positive, charge, k.one)
+        beta = _where(positive, _minimum(k.one, available / (k.alpha * safe_charge)), k.one)
+        # Clamp only absorbs rounding: alpha beta A <= E^- - E_min holds in exact arithmetic.
+        energy = _minimum(k.tank_max, _maximum(k.tank_min, energy_pre - k.alpha * beta * charge))
+    else:
+        beta = k.one
+        energy = energy_pre - k.alpha * charge
+    if type(beta) in _FLOATS and beta == 1:  # one sample, the full change: 1 * x is x, one multiply less
+        theta = Schedule(theta_prev.mass + (theta_pass.mass - theta_prev.mass),
+                         theta_prev.damping + (theta_pass.damping - theta_prev.damping),
+                         theta_prev.stiffness + (theta_pass.stiffness - theta_prev.stiffness))
+    else:
+        b = _column(beta)
+        theta = Schedule(theta_prev.mass + b * (theta_pass.mass - theta_prev.mass),
+                         theta_prev.damping + b * (theta_pass.damping - theta_prev.damping),
+                         theta_prev.stiffness + b * (theta_pass.stiffness - theta_prev.stiffness))
+    return TankResult(theta, energy, beta, charge, credit)
+
+
+# ----------------------------------------------------------------------------------------- recovery
+
+def recovery(config: ShieldConfig, theta_prev: Schedule, intervention) -> Schedule:
+    """Recovery map R (Sec. Guarded Execution): move toward a safe schedule without adding storage.
+
+    Mass is kept or reduced, damping kept or raised, stiffness kept or lowered, each toward its target by
+    a fraction per sample. `intervention` (hold/retreat/stop) uses the hold targets at `hold_rate`;
+    otherwise (a gate rejection) the recovery targets at `recovery_rate`.
+    """
+    k = _constants(config, theta_prev.mass.dtype)
+    rate = _column(_where(intervention, k.hold_rate, k.recovery_rate))
+    mass_target = _where_axes(intervention, k.hold_mass, k.recovery_mass)
+    damping_target = _where_axes(intervention, k.hold_damping, k.recovery_damping)
+    stiffness_target = _where_axes(intervention, k.hold_stiffness, k.recovery_stiffness)
+    zero = k.zero
+    return Schedule(
+        mass=theta_prev.mass - rate * np.maximum(theta_prev.mass - mass_target, zero),
+        damping=theta_prev.damping + rate * np.maximum(damping_target - theta_prev.damping, zero),
+        stiffness=theta_prev.stiffness - rate * np.maximum(theta_prev.stiffness - stiffness_target, zero),
+    )
+
+
+# ----------------------------------------------------------------------------------------- governor
+
+class GovernorResult(NamedTuple):
+    state: GovernorState
+    mode: Array  # int32 GovernorMode h_k
+    events: Array  # int32 GovernorEvent mask
+    velocity_scale: Array
+
+
+def governor_step(config: ShieldConfig, governor: GovernorState, wrench, wrench_stamp_s, state_ok, dt_ok,
+                  time_s, dt_s) -> GovernorResult:
+    """Force/torque governor: events from the wrench, then the latched mode and its velocity scale.
+
+    Instantaneous level (highest wins): STOP for a hard force/torque, an invalid state or dt, or a hold
+    longer than `stale_command_s`; HOLD for a stale, future-dated or non-finite wrench; RETREAT for an
+    impulse over its limit; IMPACT for an impact rate over its limit; SOFT for a soft force/torque.
+    A mode stays latched for its dwell after its last triggering sample; STOP is absorbing.
+    `dt_s` must be valid here (the caller substitutes the nominal period when `dt_ok` is False).
+    """
+    k = _constants(config, governor.lateral_impulse.dtype)
+    age = time_s - wrench_stamp_s
+    wrench_finite = _all(np.isfinite(wrench))
+    wrench_fresh = _finite(age) & (age >= 0) & (age <= k.stale_wrench_s)
+    wrench_ok = wrench_finite & wrench_fresh
+    w = _where_axes(wrench_ok, wrench, k.zeros6)
+    lateral = np.sqrt(_axis(w, 0) ** 2 + _axis(w, 1) ** 2)
+    moment = w[..., 3:]
+    torque = np.sqrt(_dot(moment, moment))
+    decay = np.exp(-dt_s / k.impulse_window_s)
+    lateral_impulse = _where(wrench_ok, decay * governor.lateral_impulse + lateral * dt_s,
+                             governor.lateral_impulse)
+    torque_impulse = _where(wrench_ok, decay * governor.torque_impulse + torque * dt_s,
+                            governor.torque_impulse)
+    force = w[..., :3]
+    rate_valid = wrench_ok & governor.has_last_force
+    change = force - governor.last_force
+    impact_rate = _where(rate_valid, np.sqrt(_dot(change, change)) / dt_s, k.zero)
+
+    soft_force, soft_torque = lateral > k.soft_lateral_force_n, torque > k.soft_torque_nm
+    hard_force, hard_torque = lateral > k.hard_lateral_force_n, torque > k.hard_torque_nm
+    force_impulse, torque_impulse_over = (lateral_impulse > k.lateral_impulse_ns,
+                                          torque_impulse > k.torque_impulse_nms)
+    hard = hard_force | hard_torque
+    impulse = force_impulse | torque_impulse_over
+    impact = impact_rate > k.impact_rate_n_per_s
+    soft = soft_force | soft_torque
+    stale = _not(wrench_fresh)
+    nonfinite = _not(wrench_finite)
+    held = stale | nonfinite
+    state_invalid, dt_invalid = _not(state_ok), _not(dt_ok)
+    hold_elapsed = _where(held, governor.hold_elapsed_s + dt_s, k.zero)
+    hold_timeout = hold_elapsed > k.stale_command_s
+    events = (_bit(soft_force, _EVENT["SOFT_FORCE"])
+              | _bit(soft_torque, _EVENT["SOFT_TORQUE"])
+              | _bit(hard_force, _EVENT["HARD_FORCE"])
+              | _bit(hard_torque, _EVENT["HARD_TORQUE"])
+              | _bit(force_impulse, _EVENT["FORCE_IMPULSE"])
+              | _bit(torque_impulse_over, _EVENT["TORQUE_IMPULSE"])
+              | _bit(impact, _EVENT["IMPACT"])
+              | _bit(stale, _EVENT["WRENCH_STALE"])
+              | _bit(nonfinite, _EVENT["WRENCH_NONFINITE"])
+              | _bit(state_invalid, _EVENT["STATE_INVALID"])
+              | _bit(dt_invalid, _EVENT["DT_INVALID"])
+              | _bit(hold_timeout, _EVENT["HOLD_TIMEOUT"]))
+    # jnp.select: the first true condition wins.
+    level = _where(hard | state_invalid | dt_invalid | hold_timeout, _STOP,
+                   _where(held, _HOLD, _where(impulse, _RETREAT, _where(impact, _IMPACT,
+                                                                        _where(soft, _SOFT, _SAFE)))))
+    remaining = governor.latch_remaining_s - dt_s
+    escalate = level >= governor.mode
+    keep = _not(escalate) & (remaining > 0)
+    mode = _where(keep, governor.mode, level)
+    mode = _where(governor.mode == _STOP, _STOP, mode)
+    latch_remaining = _where(keep, remaining, k.dwell_table[level])
+    new_state = GovernorState(mode=mode, latch_remaining_s=latch_remaining, hold_elapsed_s=hold_elapsed,
+                              lateral_impulse=lateral_impulse, torque_impulse=torque_impulse,
+                              last_force=_where_axes(wrench_ok, force, governor.last_force),
+                              has_last_force=wrench_ok)
+    return GovernorResult(new_state, mode, events, k.scale_table[mode])
+
+
+# --------------------------------------------------------------------------------------------- gate
+
+class GateResult(NamedTuple):
+    accepted: Array  # bool g_k for the proposal received this sample
+    latched: Array  # bool: no proposal arrived, the cached one is still fresh and in context
+    reasons: Array  # int32 GateReason mask
+    context_ok: Array
+    binding_ok: Array
+    cache: ProposalCache  # updated cache
+    age_s: Array  # age of the proposal received, or of the cached one when none arrived
+
+
+def gate(config: ShieldConfig, state: ShieldState, inputs: ShieldInput) -> GateResult:
+    """Alg. 1 lines 1-5: finite, fresh, timing, binding and context checks; cache what passes.
+
+    With `enable_gate=False` every delivered proposal is accepted (the ablation); the reasons the gate
+    would have given are still recorded.
+    """
+    now = inputs.time_s
+    return _gate(config, _constants(config, now.dtype if hasattr(now, "dtype") else default_dtype()), state,
+                 inputs, now)
+
+
+def _gate(config: ShieldConfig, k: _Constants, state: ShieldState, inputs: ShieldInput, now) -> GateResult:
+    """`gate` with the constants and the clock passed in (`shield_step` casts the clock first)."""
+    p = inputs.proposal
+    if type(p.present) is np.bool_ and not p.present:  # one sample, nothing arrived: `checked` is unused
+        finite = _TRUE
+    else:
+        finite = _schedule_finite(p.theta) & _finite(p.issued_s) & _finite(p.received_s)
+    age = now - p.issued_s
+    fresh = age <= k.stale_proposal_s
+    latency = p.received_s - p.issued_s
+    timing = (latency >= 0) & (latency <= k.service_timeout_s) & (p.received_s <= now)
+    binding_in_range = (p.binding >= 0) & (p.binding < inputs.num_bindings)
+    binding_unlocked = (state.binding < 0) | (state.stage < config.binding_lock_stage)
+    binding_ok = p.binding_valid & binding_in_range & (binding_unlocked | (p.binding == state.binding))
+    context_ok = (p.context_id == inputs.context_id) & (p.stage >= 0) & (p.stage < config.num_stages)
+    checked = (_bit(_not(finite), _REASON["NONFINITE"]) | _bit(_not(fresh), _REASON["STALE"])
+               | _bit(_not(timing), _REASON["TIMING"]) | _bit(_not(binding_ok), _REASON["BINDING"])
+               | _bit(_not(context_ok), _REASON["CONTEXT"]))
+    cache = state.cache
+    cache_age = now - cache.issued_s
+    cache_fresh = cache.valid & (cache_age <= k.stale_proposal_s) & (cache.context_id == inputs.context_id)
+    missing_reasons = _REASON["MISSING"] | _bit(cache.valid & _not(cache_fresh), _REASON["STALE"])
+    reasons = _where(p.present, checked, missing_reasons)
+    accepted = p.present & ((reasons == 0) | k.gate_off)
+    latched = _not(p.present) & cache_fresh
+    new_cache = ProposalCache(valid=cache.valid | accepted,
+                              theta=_where_schedule(accepted, p.theta, cache.theta),
+                              binding=_where(accepted, p.binding, cache.binding),
+                              stage=_where(accepted, p.stage, cache.stage),
+                              recovery_cue=_where(accepted, p.recovery_cue, cache.recovery_cue),
+                              issued_s=_where(accepted, p.issued_s, cache.issued_s),
+                              context_id=_where(accepted, p.context_id, cache.context_id),
+                              source_id=_where(accepted, p.source_id, cache.source_id))
+    return GateResult(accepted, latched, reasons, context_ok, binding_ok, new_cache,
+                      _where(p.present, age, cache_age))
+
+
+# --------------------------------------------------------------------------------------- shield step
+
+def state_valid(config: ShieldConfig, position, velocity, state_stamp_s, time_s):
+    """A3 and freshness: finite pose/velocity inside the configured limits, estimated recently.
+
+    |x| <= limit is False for NaN and +-inf (the limits are finite), so it also checks finiteness.
+    """
+    k = _constants(config, position.dtype)
+    age = time_s - state_stamp_s
+    return (_all(np.abs(position) <= k.position_limit) & _all(np.abs(velocity) <= k.velocity_limit)
+            & _finite(age) & (age >= 0) & (age <= k.stale_state_s))
+
+
+def storage(theta: Schedule, position, velocity):
+    """V(M, K) = 1/2 v^T M v + 1/2 x^T K x, the admittance port's stored energy."""
+    return _storage(theta, position**2, velocity**2)
+
+
+def _storage(theta: Schedule, position_squared, velocity_squared):
+    """`storage` from x**2 and v**2 (`shield_step` evaluates three storages at the same x and v)."""
+    return 0.5 * _dot(theta.mass, velocity_squared) + 0.5 * _dot(theta.stiffness, position_squared)
+
+
+def fixed_parameter_residual(theta_prev: Schedule, prev_position, prev_velocity, position, velocity, wrench,
+                             dt_s):
+    """epsilon_k of Eq. 6, the smallest residual with theta_{k-1} held over the interval:
+
+    epsilon = V_k(M_{k-1},K_{k-1}) - V_{k-1}(M_{k-1},K_{k-1}) - F_k^T v_k dt + P_{D,k}.
+    """
+    return (storage(theta_prev, position, velocity) - storage(theta_prev, prev_position, prev_velocity)
+            - dt_s * _dot(wrench, velocity) + damping_credit(theta_prev, velocity, dt_s))
+
+
+def _check_dt(dt_s):
+    """The robot boundary (strict=True): dt must be finite and > 0."""
+    bad = ~(np.isfinite(dt_s) & (dt_s > 0))
+    if np.any(bad):
+        value = np.asarray(dt_s)[bad] if np.ndim(dt_s) else dt_s
+        raise ValueError(f"ShieldInput.dt_s must be finite and > 0, got {value}")
+
+
+def shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, *, strict: bool = False):
+    """One control sample: gate -> governor/recovery -> project -> tank. Returns `(state, trace)`.
+
+    The applied schedule `trace.theta` is the only thing that may reach the admittance port; with
+    `velocity_scale` it is all the port needs. On an invalid dt (<= 0, non-finite, or longer than the
+    stale-command limit) the governor stops and the previous schedule is held unchanged. With
+    `strict=True` a non-finite or non-positive dt (after the cast to the state's dtype) raises
+    `ValueError` naming `ShieldInput.dt_s` and the limit instead; a dt over `stale_command_s` still stops.
+    """
+    with np.errstate(all="ignore"):
+        return _shield_step(config, state, inputs, strict)
+
+
+def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, strict: bool):
+    dtype = state.tank_energy.dtype
+    k = _constants(config, dtype)
+    time_s = _cast(inputs.time_s, dtype)
+    dt_raw = _cast(inputs.dt_s, dtype)
+    if strict:
+        _check_dt(dt_raw)
+    dt_ok = _finite(dt_raw) & (dt_raw > 0) & (dt_raw <= k.stale_command_s) & _finite(time_s)
+    dt_s = _where(dt_ok, dt_raw, k.dt_s)
+    state_ok = state_valid(config, inputs.position, inputs.velocity, inputs.state_stamp_s, time_s)
+    position = _where_axes(state_ok, inputs.position, k.zeros6)
+    velocity = _where_axes(state_ok, inputs.velocity, k.zeros6)
+    theta_prev = state.theta
+
+    # Alg. 1: gate, then the governor, then the candidate.
+    gated = _gate(config, k, state, inputs, time_s)
+    governed = governor_step(config, state.governor, inputs.wrench, inputs.wrench_stamp_s, state_ok, dt_ok,
+                             time_s, dt_s)
+    mode = governed.mode
+    intervention = mode >= _RETREAT
+    proposal = inputs.proposal
+    use_proposal = _not(intervention) & gated.accepted
+    use_latch = _not(intervention) & _not(gated.accepted) & gated.latched
+    if type(use_proposal) is np.bool_ and (use_proposal or use_latch):  # one sample, R not needed
+        theta0 = proposal.theta if use_proposal else state.cache.theta
+    else:
+        recovered = recovery(config, theta_prev, intervention)
+        theta0 = _where_schedule(use_proposal, proposal.theta,
+                                 _where_schedule(use_latch, state.cache.theta, recovered))
+    candidate = _where(intervention, _CANDIDATE_GOVERNOR,
+                       _where(use_proposal, _CANDIDATE_FRESH,
+                              _where(use_latch, _CANDIDATE_LATCHED, _CANDIDATE_RECOVERY)))
+    cue = _where(use_proposal, proposal.recovery_cue, use_latch & state.cache.recovery_cue)
+    # Forward stage transitions only from a fresh accepted proposal with the governor safe and no cue.
+    proposed_stage = _where(gated.accepted, proposal.stage, state.stage)
+    advance_ok = gated.accepted & (mode == _SAFE) & _not(proposal.recovery_cue)
+    stage = _where((proposed_stage > state.stage) & _not(advance_ok), state.stage, proposed_stage)
+    binding = _where(gated.accepted, proposal.binding, state.binding)
+
+    # Alg. 2 and 3.
+    theta_pass = project(config, theta0, theta_prev, dt_s)
+    position_envelope = np.abs(position) + k.position_pad
+    velocity_envelope = np.abs(velocity) + k.velocity_pad
+    velocity_squared = velocity**2
+    credit = dt_s * _dot(theta_prev.damping, velocity_squared)  # damping_credit(theta_prev, velocity, dt_s)
+    tank = tank_update(config, theta_pass, theta_prev, state.tank_energy, credit, position_envelope,
+                       velocity_envelope)
+    theta = tank.theta
+    # The convex interpolation keeps the boxes and the (affine) margin; these two lines absorb rounding only.
+    if config.enable_box:
+        theta = clip_to_box(config, theta)
+    if config.enable_margin:
+        theta = drop_short_mass_jumps(config, theta, theta_prev, dt_s)
+    theta = _where_schedule(dt_ok, theta, theta_prev)
+    energy = _where(dt_ok, tank.tank_energy, state.tank_energy)
+    credit = _where(dt_ok, credit, k.zero)
+    charge = _where(dt_ok, tank.tank_charge, k.zero)
+    beta = _where(dt_ok, tank.beta, k.one)
+
+    # V_k(theta_{k-1}) appears in the switch storage and in the residual, and P_{D,k} before its dt mask:
+    # evaluated once each, the same operations as JAX's separate calls give the same values.
+    position_squared = position**2
+    stored_prev = _storage(theta_prev, position_squared, velocity_squared)
+    switch_storage = _storage(theta, position_squared, velocity_squared) - stored_prev
+    storage_slack = credit - (switch_storage + energy - state.tank_energy)
+    # all(isfinite(wrench)), as the governor's WRENCH_NONFINITE bit says
+    wrench_finite = (governed.events & _EVENT["WRENCH_NONFINITE"]) == 0
+    residual_valid = state.has_prev & state_ok & dt_ok & wrench_finite
+    # fixed_parameter_residual(theta_prev, prev_position, prev_velocity, position, velocity, wrench, dt_s):
+    residual = _where(
+        residual_valid,
+        stored_prev - storage(theta_prev, state.prev_position, state.prev_velocity)
+        - dt_s * _dot(_where_axes(residual_valid, inputs.wrench, k.zeros6), velocity) + tank.damping_credit,
+        k.zero)
+    terminated = state.terminated | (mode == _STOP)
+    source_id = _where(use_proposal, proposal.source_id, _where(use_latch, state.cache.source_id, _MINUS_ONE))
+
+    new_state = ShieldState(theta=theta, tank_energy=energy, stage=stage, binding=binding, cache=gated.cache,
+                            governor=governed.state, prev_position=position, prev_velocity=velocity,
+                            has_prev=state_ok & dt_ok, terminated=terminated)
+    trace = Trace(source_id=source_id, candidate=candidate, accepted=gated.accepted,
+                  latched=use_latch, gate_reasons=gated.reasons, freshness_s=gated.age_s,
+                  context_ok=gated.context_ok, binding_ok=gated.binding_ok,
+                  recovery=(candidate >= _CANDIDATE_RECOVERY) | cue, residual=residual,
+                  beta=beta, tank_energy=energy, tank_charge=charge, damping_credit=credit,
+                  storage_slack=storage_slack, theta=theta,
+                  margin_min=np.minimum.reduce(margin(theta.mass, theta.damping, theta_prev.mass, dt_s),
+                                               axis=-1),
+                  governor_mode=mode, governor_events=governed.events, velocity_scale=governed.velocity_scale,
+                  stage=stage, binding=binding, dt_ok=dt_ok, terminated=terminated)
+    return new_state, trace
