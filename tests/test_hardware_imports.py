@@ -1,0 +1,25 @@
+"""The robot side imports no JAX: `hardware.shield_np` and `hardware.admittance_np` in a fresh interpreter."""
+
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+PROBE = """
+import sys
+import hardware.shield_np, hardware.admittance_np
+from paco_jax.config import ShieldConfig
+config = ShieldConfig()
+state = hardware.shield_np.shield_init(config)
+proposal = hardware.shield_np.missing_proposal()
+print(sorted(name for name in sys.modules if name == "jax" or name.startswith(("jax.", "jaxlib"))))
+"""
+
+
+def test_hardware_modules_import_no_jax():
+    result = subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", f"JAX modules pulled in: {result.stdout.strip()}"
