@@ -284,10 +284,16 @@ def drop_short_mass_jumps(config: ShieldConfig, theta: Schedule, theta_prev: Sch
 
 def _drop_short_mass_jumps(k: _Constants, theta: Schedule, theta_prev: Schedule, dt) -> Schedule:
     """`drop_short_mass_jumps` with the constants and dt as a column."""
-    short = _margin(theta.mass, theta.damping, theta_prev.mass, dt) < k.two_d_margin
+    return _drop_short_mass_jumps_and_margin(k, theta, theta_prev, dt)[0]
+
+
+def _drop_short_mass_jumps_and_margin(k: _Constants, theta: Schedule, theta_prev: Schedule, dt):
+    """(`drop_short_mass_jumps`, the margin of its result, or None where a jump was dropped)."""
+    rho = _margin(theta.mass, theta.damping, theta_prev.mass, dt)
+    short = rho < k.two_d_margin
     if not np.count_nonzero(short):  # nothing to drop (the common case; same result, one `where` less)
-        return theta
-    return Schedule(np.where(short, theta_prev.mass, theta.mass), theta.damping, theta.stiffness)
+        return theta, rho
+    return Schedule(np.where(short, theta_prev.mass, theta.mass), theta.damping, theta.stiffness), None
 
 
 def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
@@ -640,9 +646,12 @@ def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, 
     # The convex interpolation keeps the boxes and the (affine) margin; these two lines absorb rounding only.
     if config.enable_box:
         theta = clip_to_box(config, theta)
+    rho = None  # the margin of theta, where it is known already
     if config.enable_margin:
-        theta = drop_short_mass_jumps(config, theta, theta_prev, dt_s)
+        theta, rho = _drop_short_mass_jumps_and_margin(k, theta, theta_prev, _column(dt_s))
     theta = _where_schedule(dt_ok, theta, theta_prev)
+    if rho is None or dt_ok is not _TRUE:
+        rho = margin(theta.mass, theta.damping, theta_prev.mass, dt_s)
     energy = _where(dt_ok, tank.tank_energy, state.tank_energy)
     credit = _where(dt_ok, credit, k.zero)
     charge = _where(dt_ok, tank.tank_charge, k.zero)
@@ -675,8 +684,7 @@ def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, 
                   recovery=(candidate >= _CANDIDATE_RECOVERY) | cue, residual=residual,
                   beta=beta, tank_energy=energy, tank_charge=charge, damping_credit=credit,
                   storage_slack=storage_slack, theta=theta,
-                  margin_min=np.minimum.reduce(margin(theta.mass, theta.damping, theta_prev.mass, dt_s),
-                                               axis=-1),
+                  margin_min=np.minimum.reduce(rho, axis=-1),
                   governor_mode=mode, governor_events=governed.events, velocity_scale=governed.velocity_scale,
                   stage=stage, binding=binding, dt_ok=dt_ok, terminated=terminated)
     return new_state, trace
