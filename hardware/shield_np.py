@@ -101,6 +101,7 @@ class _Constants:
             setattr(self, name, scalar(getattr(config, name)))
         self.dtype = dtype
         self.zero, self.one, self.inf = scalar(0), scalar(1), scalar(np.inf)
+        self.eps = scalar(np.finfo(dtype).eps)
         self.gate_off = np.bool_(not config.enable_gate)
         self.two_d_margin = 2 * self.d_margin  # as JAX: 2 * _const(d_margin)
         self.zeros6 = np.zeros(6, dtype)
@@ -296,6 +297,30 @@ def _drop_short_mass_jumps_and_margin(k: _Constants, theta: Schedule, theta_prev
     return Schedule(np.where(short, theta_prev.mass, theta.mass), theta.damping, theta.stiffness), None
 
 
+def fit_mass_to_margin(config: ShieldConfig, theta: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
+    """Where the margin is short, cut the positive mass jump to what the damping backs (Alg. 2, line 10).
+
+    The largest jump D backs is 2 dt (D - d_margin); the cut stays a few ulp of the terms inside it, so that
+    the margin as evaluated in floating point holds too. Where rounding still leaves it short, the jump is
+    dropped (`drop_short_mass_jumps`), which holds exactly.
+    """
+    return _fit_mass_to_margin_and_margin(_constants(config, theta.mass.dtype), theta, theta_prev,
+                                          _column(dt_s))[0]
+
+
+def _fit_mass_to_margin_and_margin(k: _Constants, theta: Schedule, theta_prev: Schedule, dt):
+    """(`fit_mass_to_margin` with dt as a column, the margin of its result or None where a jump was dropped)."""
+    rho = _margin(theta.mass, theta.damping, theta_prev.mass, dt)
+    short = rho < k.two_d_margin
+    if not np.count_nonzero(short):  # nothing to cut (the common case; same result, fewer operations)
+        return theta, rho
+    supported = 2 * dt * (theta.damping - k.d_margin)
+    allowance = 2 * k.eps * (np.abs(theta_prev.mass) + np.abs(supported) + 2 * dt * theta.damping)
+    cut = theta_prev.mass + np.maximum(supported - allowance, k.zero)
+    mass = np.where(short, np.minimum(theta.mass, cut), theta.mass)
+    return _drop_short_mass_jumps_and_margin(k, theta._replace(mass=mass), theta_prev, dt)
+
+
 def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
     """Alg. 2: clip into the boxes, then per axis raise damping, then cut the positive mass jump.
 
@@ -308,20 +333,17 @@ def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) 
     d_margin, dt = k.d_margin, _column(dt_s)
     mass, damping = theta.mass, theta.damping
     short = _margin(mass, damping, theta_prev.mass, dt) < k.two_d_margin
-    if not np.count_nonzero(short):  # no axis short: the raise, the cut and the drop below change nothing
+    if not np.count_nonzero(short):  # no axis short: the raise and the cut below change nothing
         return theta
     jump = mass - theta_prev.mass
-    # Raise damping to d_margin + jump / (2 dt), within the box. One ulp up: the rounded sum can fall below
-    # the exact value, which would leave the margin short and drop a mass jump that damping supports.
-    needed = np.nextafter(d_margin + jump / (2 * dt), k.inf)
+    # Raise damping to d_margin + jump / (2 dt), within the box, plus a few ulp of the terms of the margin so
+    # that the margin also holds as evaluated in floating point.
+    needed = d_margin + jump / (2 * dt)
+    needed = needed + 4 * k.eps * (np.abs(needed) + np.abs(mass) / (2 * dt))
     raised = np.minimum(k.damping_max, np.maximum(damping, needed))
     damping = np.where(short, raised, damping)
-    short = _margin(mass, damping, theta_prev.mass, dt) < k.two_d_margin
-    # Then cut the positive mass jump to what the damping supports, one ulp down (never below the previous
-    # mass): the rounded sum can land above the exact value, and the check below would then drop the whole jump.
-    supported = np.nextafter(theta_prev.mass + 2 * dt * (damping - d_margin), -k.inf)
-    mass = np.where(short, np.maximum(theta_prev.mass, supported), mass)
-    return _drop_short_mass_jumps(k, Schedule(mass, damping, theta.stiffness), theta_prev, dt)
+    # Then cut the positive mass jump to what the damping supports.
+    return _fit_mass_to_margin_and_margin(k, Schedule(mass, damping, theta.stiffness), theta_prev, dt)[0]
 
 
 # --------------------------------------------------------------------------------------------- tank
@@ -366,15 +388,18 @@ def tank_update(config: ShieldConfig, theta_pass: Schedule, theta_prev: Schedule
     else:
         beta = k.one
         energy = energy_pre - k.alpha * charge
-    if type(beta) in _FLOATS and beta == 1:  # one sample, the full change: 1 * x is x, one multiply less
-        theta = Schedule(theta_prev.mass + (theta_pass.mass - theta_prev.mass),
-                         theta_prev.damping + (theta_pass.damping - theta_prev.damping),
-                         theta_prev.stiffness + (theta_pass.stiffness - theta_prev.stiffness))
+    # beta = 1 applies theta_pass as it is (re-rounding it through the interpolation could undo the margin).
+    if type(beta) in _FLOATS:  # one sample
+        if beta == 1:
+            theta = theta_pass
+        else:
+            theta = Schedule(theta_prev.mass + beta * (theta_pass.mass - theta_prev.mass),
+                             theta_prev.damping + beta * (theta_pass.damping - theta_prev.damping),
+                             theta_prev.stiffness + beta * (theta_pass.stiffness - theta_prev.stiffness))
     else:
         b = _column(beta)
-        theta = Schedule(theta_prev.mass + b * (theta_pass.mass - theta_prev.mass),
-                         theta_prev.damping + b * (theta_pass.damping - theta_prev.damping),
-                         theta_prev.stiffness + b * (theta_pass.stiffness - theta_prev.stiffness))
+        full = b == 1
+        theta = Schedule(*(np.where(full, new, old + b * (new - old)) for new, old in zip(theta_pass, theta_prev)))
     return TankResult(theta, energy, beta, charge, credit)
 
 
@@ -648,7 +673,7 @@ def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, 
         theta = clip_to_box(config, theta)
     rho = None  # the margin of theta, where it is known already
     if config.enable_margin:
-        theta, rho = _drop_short_mass_jumps_and_margin(k, theta, theta_prev, _column(dt_s))
+        theta, rho = _fit_mass_to_margin_and_margin(k, theta, theta_prev, _column(dt_s))
     theta = _where_schedule(dt_ok, theta, theta_prev)
     if rho is None or dt_ok is not _TRUE:
         rho = margin(theta.mass, theta.damping, theta_prev.mass, dt_s)

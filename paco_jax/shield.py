@@ -107,6 +107,24 @@ def drop_short_mass_jumps(config: ShieldConfig, theta: Schedule, theta_prev: Sch
     return theta._replace(mass=jnp.where(short, theta_prev.mass, theta.mass))
 
 
+def fit_mass_to_margin(config: ShieldConfig, theta: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
+    """Where the margin is short, cut the positive mass jump to what the damping backs (Alg. 2, line 10).
+
+    The largest jump D backs is 2 dt (D - d_margin); the cut stays a few ulp of the terms inside it, so that
+    the margin as evaluated in floating point holds too. Where rounding still leaves it short, the jump is
+    dropped (`drop_short_mass_jumps`), which holds exactly.
+    """
+    dtype = theta.mass.dtype
+    d_margin = _const(config.d_margin, dtype)
+    eps = _const(jnp.finfo(dtype).eps, dtype)
+    supported = 2 * dt_s * (theta.damping - d_margin)
+    allowance = 2 * eps * (jnp.abs(theta_prev.mass) + jnp.abs(supported) + 2 * dt_s * theta.damping)
+    cut = theta_prev.mass + jnp.maximum(supported - allowance, 0)
+    short = margin(theta.mass, theta.damping, theta_prev.mass, dt_s) < 2 * d_margin
+    mass = jnp.where(short, jnp.minimum(theta.mass, cut), theta.mass)
+    return drop_short_mass_jumps(config, theta._replace(mass=mass), theta_prev, dt_s)
+
+
 def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) -> Schedule:
     """Alg. 2: clip into the boxes, then per axis raise damping, then cut the positive mass jump.
 
@@ -117,20 +135,18 @@ def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) 
         return theta
     dtype = theta_prev.mass.dtype
     d_margin = _const(config.d_margin, dtype)
+    eps = _const(jnp.finfo(dtype).eps, dtype)
     mass, damping = theta.mass, theta.damping
     jump = mass - theta_prev.mass
     short = margin(mass, damping, theta_prev.mass, dt_s) < 2 * d_margin
-    # Raise damping to d_margin + jump / (2 dt), within the box. One ulp up: the rounded sum can fall below
-    # the exact value, which would leave the margin short and drop a mass jump that damping supports.
-    needed = jnp.nextafter(d_margin + jump / (2 * dt_s), _const(jnp.inf, dtype))
+    # Raise damping to d_margin + jump / (2 dt), within the box, plus a few ulp of the terms of the margin so
+    # that the margin also holds as evaluated in floating point.
+    needed = d_margin + jump / (2 * dt_s)
+    needed = needed + 4 * eps * (jnp.abs(needed) + jnp.abs(mass) / (2 * dt_s))
     raised = jnp.minimum(_const(config.damping_max, dtype), jnp.maximum(damping, needed))
     damping = jnp.where(short, raised, damping)
-    short = margin(mass, damping, theta_prev.mass, dt_s) < 2 * d_margin
-    # Then cut the positive mass jump to what the damping supports, one ulp down (never below the previous
-    # mass): the rounded sum can land above the exact value, and the check below would then drop the whole jump.
-    supported = jnp.nextafter(theta_prev.mass + 2 * dt_s * (damping - d_margin), _const(-jnp.inf, dtype))
-    mass = jnp.where(short, jnp.maximum(theta_prev.mass, supported), mass)
-    return drop_short_mass_jumps(config, Schedule(mass, damping, theta.stiffness), theta_prev, dt_s)
+    # Then cut the positive mass jump to what the damping supports.
+    return fit_mass_to_margin(config, Schedule(mass, damping, theta.stiffness), theta_prev, dt_s)
 
 
 # --------------------------------------------------------------------------------------------- tank
@@ -176,7 +192,9 @@ def tank_update(config: ShieldConfig, theta_pass: Schedule, theta_prev: Schedule
     else:
         beta = jnp.ones((), dtype)
         energy = energy_pre - alpha * charge
-    theta = jax.tree.map(lambda new, old: old + beta * (new - old), theta_pass, theta_prev)
+    # beta = 1 applies theta_pass as it is (re-rounding it through the interpolation could undo the margin).
+    theta = jax.tree.map(lambda new, old: jnp.where(beta == 1, new, old + beta * (new - old)), theta_pass,
+                         theta_prev)
     return TankResult(theta, energy, beta, charge, credit)
 
 
@@ -429,7 +447,7 @@ def shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput):
     if config.enable_box:
         theta = clip_to_box(config, theta)
     if config.enable_margin:
-        theta = drop_short_mass_jumps(config, theta, theta_prev, dt_s)
+        theta = fit_mass_to_margin(config, theta, theta_prev, dt_s)
     theta = _where_schedule(dt_ok, theta, theta_prev)
     energy = jnp.where(dt_ok, tank.tank_energy, state.tank_energy)
     credit = jnp.where(dt_ok, credit, 0)
