@@ -9,8 +9,9 @@ Three figures, all on the adversarial inputs of Table 1 (top), float32:
 * scan: `steps` samples inside one `lax.scan` per call, the clock and every timestamp advancing each
   sample, the state carried on the device and the trace reduced (its margin minimum), the way a rollout
   runs the shield;
-* numpy: the port in `hardware/shield_np.py`, one sample per call on one core (p50/p99 latency, the
-  robot's case) and broadcast over a batch (its best throughput).
+* numpy: the port in `hardware/shield_np.py`, one sample per call (p50/p99 latency) on the adversarial
+  stream and on a steady robot-like stream (valid data, a fresh proposal every 5th sample, latched in
+  between), and broadcast over a batch (its best throughput). Pin it to one core with `taskset -c 1`.
 
 The ratio reported is JAX scan samples/s over numpy batched samples/s, both measured in this run.
 """
@@ -118,6 +119,37 @@ def bench_numpy(batch: int, single_calls: int) -> list[dict]:
             {"mode": "numpy-batch", "batch": batch, "samples_per_s": batch / batched_s}]
 
 
+def bench_numpy_steady(calls: int) -> dict:
+    """The robot's case: 250 Hz, a fresh proposal every 5th sample (50 Hz), latched in between, valid data."""
+    from hardware import shield_np
+    from paco_jax.types import Proposal, Schedule, ShieldInput
+
+    rng = np.random.default_rng(2026)
+    state = shield_np.shield_init(CONFIG, np.float64)
+    missing = shield_np.missing_proposal(np.float64)
+    dt = CONFIG.dt_s
+    latencies = np.empty(calls)
+    for call in range(calls + 500):
+        now = 1.0 + call * dt
+        if call % 5 == 0:
+            theta = Schedule(rng.uniform(0.5, 3.0, 6), rng.uniform(20, 300, 6), rng.uniform(50, 1500, 6))
+            proposal = Proposal(np.True_, np.int32(0), np.int32(min(call // 2000, 3)), np.False_, theta,
+                                np.float64(now - 0.02), np.float64(now - 0.005), np.int32(7), np.True_,
+                                np.int32(1))
+        else:
+            proposal = missing
+        inputs = ShieldInput(proposal, rng.normal(0, 2, 6), np.float64(now - 0.002), rng.uniform(-1e-3, 1e-3, 6),
+                             rng.uniform(-1e-2, 1e-2, 6), np.float64(now - 0.002), np.float64(now), np.float64(dt),
+                             np.int32(7), np.int32(3))
+        start = time.perf_counter_ns()
+        state, _ = shield_np.shield_step(CONFIG, state, inputs)
+        if call >= 500:
+            latencies[call - 500] = time.perf_counter_ns() - start
+    return {"mode": "numpy-steady", "batch": 1, "p50_us": float(np.percentile(latencies, 50)) / 1e3,
+            "p99_us": float(np.percentile(latencies, 99)) / 1e3, "max_us": float(latencies.max()) / 1e3,
+            "samples_per_s": 1e9 / float(np.mean(latencies))}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--min-log2", type=int, default=10)
@@ -133,7 +165,7 @@ def main():
               "jax": jax.__version__, "host": platform.node(), "cpus": os.cpu_count(),
               "date": time.strftime("%Y-%m-%d")}
     print(json.dumps(header))
-    results = bench_numpy(args.numpy_batch, args.numpy_calls)
+    results = bench_numpy(args.numpy_batch, args.numpy_calls) + [bench_numpy_steady(args.numpy_calls)]
     for row in results:
         print(json.dumps(row), flush=True)
     numpy_batch_rate = results[1]["samples_per_s"]
