@@ -40,7 +40,7 @@ import jax.numpy as jnp
 
 from paco_jax.config import GovernorMode, ShieldConfig
 from paco_jax.shield import shield_init
-from paco_jax.types import GovernorState, Proposal, ProposalCache, Schedule, ShieldInput, ShieldState
+from paco_jax.types import Proposal, ProposalCache, Schedule, ShieldInput, ShieldState
 
 NUM_BINDINGS = 3  # targets in the sampled task (several ports)
 CONTEXT_ID = 7

@@ -15,6 +15,7 @@ import pytest
 from paco_jax.config import CandidateKind, GateReason, GovernorMode, ShieldConfig
 from paco_jax.shield import default_dtype, missing_proposal, recovery, shield_init, shield_step
 from paco_jax.types import Proposal, Schedule, ShieldInput
+from tests.builders import previous_theta, proposed_theta, real
 
 CONFIG = ShieldConfig()
 NO_GATE = CONFIG.replace(enable_gate=False)
@@ -28,34 +29,7 @@ NUM_BINDINGS = 3
 SOURCE = 42
 
 
-@pytest.fixture(autouse=True, params=[False, True], ids=["float32", "float64"])
-def x64(request):
-    """Every test runs in float32 and again with `jax_enable_x64` on; the flag is restored after."""
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", request.param)
-    yield request.param
-    jax.config.update("jax_enable_x64", previous)
-
-
-# -------------------------------------------------------------------------------------------- inputs
-
-def real(value):
-    return jnp.asarray(value, default_dtype())
-
-
-def schedule(mass, damping, stiffness) -> Schedule:
-    return Schedule(*(jnp.broadcast_to(real(v), (6,)) for v in (mass, damping, stiffness)))
-
-
-def proposed_theta() -> Schedule:
-    """Inside the box, below the initial recovery schedule in mass and stiffness (no tank charge) and with
-    ample margin, so an accepted proposal is applied unchanged."""
-    return schedule(0.8, 120.0, (200.0, 200.0, 200.0, 5.0, 5.0, 5.0))
-
-
-def previous_theta() -> Schedule:
-    """A previous schedule away from the recovery targets, so R(theta_prev) differs from theta_prev."""
-    return schedule(5.0, 50.0, 1000.0)
+pytestmark = pytest.mark.usefixtures("x64")
 
 
 def proposal(time_s, **changes) -> Proposal:

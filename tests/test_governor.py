@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from paco_jax.config import CandidateKind, GateReason, GovernorEvent, GovernorMode, ShieldConfig
-from paco_jax.shield import default_dtype, missing_proposal, recovery, shield_init, shield_step
-from paco_jax.types import Proposal, Schedule, ShieldInput
+from paco_jax.shield import missing_proposal, recovery, shield_init, shield_step
+from paco_jax.types import Proposal, ShieldInput
+from tests.builders import previous_theta, proposed_theta, real
 
 CONFIG = ShieldConfig()
 STEP = jax.jit(shield_step, static_argnums=0)
@@ -32,32 +33,7 @@ SCALE = {Mode.SAFE: 1.0, Mode.SOFT: CONFIG.soft_velocity_scale, Mode.IMPACT: CON
          Mode.RETREAT: CONFIG.retreat_velocity_scale, Mode.HOLD: 0.0, Mode.STOP: 0.0}
 
 
-@pytest.fixture(autouse=True, params=[False, True], ids=["float32", "float64"])
-def x64(request):
-    """Every test runs in float32 and again with `jax_enable_x64` on; the flag is restored after."""
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", request.param)
-    yield request.param
-    jax.config.update("jax_enable_x64", previous)
-
-
-# -------------------------------------------------------------------------------------------- inputs
-
-def real(value):
-    return jnp.asarray(value, default_dtype())
-
-
-def schedule(mass, damping, stiffness) -> Schedule:
-    return Schedule(*(jnp.broadcast_to(real(v), (6,)) for v in (mass, damping, stiffness)))
-
-
-def proposed_theta() -> Schedule:
-    """Inside the box, with ample margin and no tank charge from `previous_theta`: applied unchanged."""
-    return schedule(0.8, 120.0, (200.0, 200.0, 200.0, 5.0, 5.0, 5.0))
-
-
-def previous_theta() -> Schedule:
-    return schedule(5.0, 50.0, 1000.0)
+pytestmark = pytest.mark.usefixtures("x64")
 
 
 def proposal(time_s, theta=None) -> Proposal:
