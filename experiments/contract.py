@@ -83,50 +83,53 @@ def _independent_counter(config: ShieldConfig, chunk: int, dtype):
     return count
 
 
-def run_independent(config: ShieldConfig, key, n: int, dtype) -> dict[str, int]:
-    """Violation counts over `n` independent adversarial samples, in chunks of at most 2^17."""
-    chunk = min(n, CHUNK)
-    count = _independent_counter(config, chunk, dtype)
+def _accumulate(count, key, total: int, block: int) -> dict[str, int]:
+    """Sum `count(fold_in(key, i), valid)` over blocks of `block` items until `total` items are counted."""
     totals = dict.fromkeys(COUNT_FIELDS, 0)
-    for index in range(math.ceil(n / chunk)):
-        result = count(jax.random.fold_in(key, index), min(chunk, n - index * chunk))
+    for index in range(math.ceil(total / block)):
+        result = count(jax.random.fold_in(key, index), min(block, total - index * block))
         for field, value in result.items():
             totals[field] += int(value)
     return totals
+
+
+def run_independent(config: ShieldConfig, key, n: int, dtype) -> dict[str, int]:
+    """Violation counts over `n` independent adversarial samples, in chunks of at most 2^17."""
+    chunk = min(n, CHUNK)
+    return _accumulate(_independent_counter(config, chunk, dtype), key, n, chunk)
+
+
+def scan_sequence(config: ShieldConfig, key, steps: int, dtype):
+    """One adversarial run of `steps` samples with all shield state carried by `lax.scan`.
+
+    Proposals are adversarial, measurements valid (`measurement_faults=False`) so that one stop does not
+    end the run. Returns (previous state, input, new state, trace), each with a leading `steps` axis.
+    """
+    k_state, k_steps = jax.random.split(key)
+    state0 = sample_state(config, k_state, 0.0, dtype)
+
+    def body(carry, step_key):
+        state, time_s = carry
+        inputs = sample_input(config, step_key, state, time_s, measurement_faults=False)
+        new, trace = shield_step(config, state, inputs)
+        dt = jnp.where(trace.dt_ok, inputs.dt_s, config.dt_s)
+        return (new, time_s + dt), (state, inputs, new, trace)
+
+    return jax.lax.scan(body, (state0, jnp.zeros((), state0.tank_energy.dtype)), jax.random.split(k_steps, steps))[1]
 
 
 def run_sequences(config: ShieldConfig, key, sequences: int, steps: int, dtype) -> dict[str, int]:
     """Violation counts over `sequences` scanned runs of `steps` samples each, state carried."""
-
-    def one_sequence(seq_key):
-        k_state, k_steps = jax.random.split(seq_key)
-        state0 = sample_state(config, k_state, 0.0, dtype)
-
-        def body(carry, step_key):
-            state, time_s = carry
-            inputs = sample_input(config, step_key, state, time_s, measurement_faults=False)
-            new, trace = shield_step(config, state, inputs)
-            dt = jnp.where(trace.dt_ok, inputs.dt_s, config.dt_s)
-            return (new, time_s + dt), (state, inputs, new, trace)
-
-        _, records = jax.lax.scan(body, (state0, jnp.zeros((), state0.tank_energy.dtype)),
-                                  jax.random.split(k_steps, steps))
-        return records
+    block = max(1, min(sequences, CHUNK // steps))
 
     @jax.jit
     def count(block_key, valid):
-        prev, inputs, new, trace = jax.vmap(one_sequence)(jax.random.split(block_key, block))
+        records = jax.vmap(lambda k: scan_sequence(config, k, steps, dtype))(jax.random.split(block_key, block))
         mask = jnp.broadcast_to((jnp.arange(block) < valid)[:, None], (block, steps)).reshape(-1)
-        flat = lambda tree: jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)  # noqa: E731
-        return _counts(config, flat(prev), flat(inputs), flat(new), flat(trace), mask)
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records)
+        return _counts(config, *flat, mask)
 
-    block = max(1, min(sequences, CHUNK // steps))
-    totals = dict.fromkeys(COUNT_FIELDS, 0)
-    for index in range(math.ceil(sequences / block)):
-        result = count(jax.random.fold_in(key, index), min(block, sequences - index * block))
-        for field, value in result.items():
-            totals[field] += int(value)
-    return totals
+    return _accumulate(count, key, sequences, block)
 
 
 def _row(label: str, counts: dict[str, int]) -> list[str]:

@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.adversarial import sample_batch, sample_input, sample_state
+from experiments.adversarial import sample_batch
+from experiments.contract import scan_sequence
 from paco_jax.config import CandidateKind, GateReason, GovernorMode, ShieldConfig
 from paco_jax.contract import check_contract
 from paco_jax.shield import shield_step, storage
@@ -99,22 +100,10 @@ def test_without_projection_the_same_samples_violate_the_margin(dtype):
 
 
 def _sequences(config, sequences, steps, dtype, seed=7):
-    def one(key):
-        k_state, k_steps = jax.random.split(key)
-        state0 = sample_state(config, k_state, 0.0, dtype)
-
-        def body(carry, step_key):
-            state, time_s = carry
-            inputs = sample_input(config, step_key, state, time_s, measurement_faults=False)
-            new, trace = shield_step(config, state, inputs)
-            return (new, time_s + inputs.dt_s), (state, inputs, new, trace)
-
-        return jax.lax.scan(body, (state0, jnp.zeros((), state0.tank_energy.dtype)),
-                            jax.random.split(k_steps, steps))[1]
-
     @jax.jit
     def run(key):
-        prev, inputs, new, trace = jax.vmap(one)(jax.random.split(key, sequences))
+        prev, inputs, new, trace = jax.vmap(lambda k: scan_sequence(config, k, steps, dtype))(
+            jax.random.split(key, sequences))
         check = jax.vmap(jax.vmap(lambda a, b, c, d: check_contract(config, a, b, c, d)))(prev, inputs, new, trace)
         # Storage inequality of Theorem 1 with the residual of Eq. 6 as the trace records it.
         s_new = jax.vmap(jax.vmap(storage))(trace.theta, new.prev_position, new.prev_velocity) + new.tank_energy
