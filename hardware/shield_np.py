@@ -32,14 +32,18 @@ Differences from `paco_jax.shield`, all deliberate:
 Results agree with JAX to rounding, not bit for bit: XLA on CPU fuses a + b * c into one FMA, orders its
 sums differently, evaluates `exp` with its own polynomial and flushes subnormals to zero.
 
-Speed (one 250 Hz sample, one core; about 65 us a `shield_step` in float64 on a 2-core KVM Xeon). Constants
-live in a per-(config, dtype) cache; on one sample, per-sample selects pick a branch instead of calling
-`np.where`, bool logic stays in numpy bools (mixed numpy/Python operands take numpy's slow path), sums of
-products are one `np.vecdot`, and work whose result is not used or cannot change is skipped: the
-recovery map when the candidate is a proposal, the finite check of a proposal that did not arrive, the
-raise/cut/drop when no axis is margin-short, the beta multiply at beta = 1. Every shortcut gives the value
-the full computation gives; `tests/test_parity.py::test_one_sample_matches_the_batch` holds one sample to
-the batched path (which takes a shortcut only where it holds for the whole batch) bit for bit.
+Speed (one 250 Hz sample, one core; about 63 us a `shield_step` in float64 on the adversarial stream of
+`benchmarks/shield_throughput.py`, 50 us on a steady robot-like one, 2-core KVM Xeon). Constants live in a
+per-(config, dtype) cache; on one sample, per-sample selects pick a branch instead of calling `np.where`,
+bool logic stays in numpy bools (mixed numpy/Python operands take numpy's slow path), sums of products are
+one `np.vecdot` (`np.dot` on one sample), bit masks are one `_mask` call, and work whose result is not used
+or cannot change is skipped: the recovery map when the candidate is a proposal, the checks of a proposal
+that did not arrive, the cache update when nothing was accepted, the raise/cut/drop when no axis is
+margin-short, the beta multiply at beta = 1, the second clip and mass fit when beta = 1 applies a
+candidate the projection only clipped (its margin is reused), the residual's terms when it is invalid.
+Every shortcut gives the value the full computation gives;
+`tests/test_parity.py::test_one_sample_matches_the_batch` holds one sample to the batched path (which takes
+a shortcut only where it holds for the whole batch) bit for bit.
 """
 
 from __future__ import annotations
@@ -210,7 +214,13 @@ def _all(values):
 
 
 def _dot(a, b):
-    """sum(a * b, axis=-1) in one call (`np.vecdot`; a sum's order is unspecified in XLA as well)."""
+    """sum(a * b, axis=-1) in one call (`np.vecdot`; a sum's order is unspecified in XLA as well).
+
+    On one sample `np.dot`, which is faster and runs the same inner product (the dtype's `dotfunc`) in the
+    same order, so the two agree bit for bit.
+    """
+    if a.ndim == 1 and b.ndim == 1:
+        return np.dot(a, b)
     return np.vecdot(a, b)
 
 
@@ -225,6 +235,19 @@ def _bit(condition, flag):
     if kind is np.bool_ or kind is bool:
         return flag if condition else _ZERO32
     return np.where(condition, flag, _ZERO32)
+
+
+def _mask(*bits):
+    """The OR of `_bit(condition, flag)` over (condition, flag) pairs, one Python loop instead of a call a bit."""
+    total = _ZERO32
+    for condition, flag in bits:
+        kind = type(condition)
+        if kind is np.bool_ or kind is bool:
+            if condition:
+                total = total | flag
+        else:
+            total = total | np.where(condition, flag, _ZERO32)
+    return total
 
 
 # ----------------------------------------------------------------------------------------------- init
@@ -326,15 +349,21 @@ def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) 
 
     `dt_s` must be positive and finite (the caller substitutes the nominal period for an invalid dt).
     """
+    return _project_and_margin(config, _constants(config, theta_prev.mass.dtype), theta0, theta_prev,
+                               _column(dt_s))[0]
+
+
+def _project_and_margin(config: ShieldConfig, k: _Constants, theta0: Schedule, theta_prev: Schedule, dt):
+    """(`project` with dt as a column, its margin where it only clipped (no axis short), else None)."""
     theta = clip_to_box(config, theta0) if config.enable_box else theta0
     if not config.enable_margin:
-        return theta
-    k = _constants(config, theta_prev.mass.dtype)
-    d_margin, dt = k.d_margin, _column(dt_s)
+        return theta, None
+    d_margin = k.d_margin
     mass, damping = theta.mass, theta.damping
-    short = _margin(mass, damping, theta_prev.mass, dt) < k.two_d_margin
+    rho = _margin(mass, damping, theta_prev.mass, dt)
+    short = rho < k.two_d_margin
     if not np.count_nonzero(short):  # no axis short: the raise and the cut below change nothing
-        return theta
+        return theta, rho
     jump = mass - theta_prev.mass
     # Raise damping to d_margin + jump / (2 dt), within the box, plus a few ulp of the terms of the margin so
     # that the margin also holds as evaluated in floating point.
@@ -343,7 +372,7 @@ def project(config: ShieldConfig, theta0: Schedule, theta_prev: Schedule, dt_s) 
     raised = np.minimum(k.damping_max, np.maximum(damping, needed))
     damping = np.where(short, raised, damping)
     # Then cut the positive mass jump to what the damping supports.
-    return _fit_mass_to_margin_and_margin(k, Schedule(mass, damping, theta.stiffness), theta_prev, dt)[0]
+    return _fit_mass_to_margin_and_margin(k, Schedule(mass, damping, theta.stiffness), theta_prev, dt)[0], None
 
 
 # --------------------------------------------------------------------------------------------- tank
@@ -477,18 +506,18 @@ def governor_step(config: ShieldConfig, governor: GovernorState, wrench, wrench_
     state_invalid, dt_invalid = _not(state_ok), _not(dt_ok)
     hold_elapsed = _where(held, governor.hold_elapsed_s + dt_s, k.zero)
     hold_timeout = hold_elapsed > k.stale_command_s
-    events = (_bit(soft_force, _EVENT["SOFT_FORCE"])
-              | _bit(soft_torque, _EVENT["SOFT_TORQUE"])
-              | _bit(hard_force, _EVENT["HARD_FORCE"])
-              | _bit(hard_torque, _EVENT["HARD_TORQUE"])
-              | _bit(force_impulse, _EVENT["FORCE_IMPULSE"])
-              | _bit(torque_impulse_over, _EVENT["TORQUE_IMPULSE"])
-              | _bit(impact, _EVENT["IMPACT"])
-              | _bit(stale, _EVENT["WRENCH_STALE"])
-              | _bit(nonfinite, _EVENT["WRENCH_NONFINITE"])
-              | _bit(state_invalid, _EVENT["STATE_INVALID"])
-              | _bit(dt_invalid, _EVENT["DT_INVALID"])
-              | _bit(hold_timeout, _EVENT["HOLD_TIMEOUT"]))
+    events = _mask((soft_force, _EVENT["SOFT_FORCE"]),
+                   (soft_torque, _EVENT["SOFT_TORQUE"]),
+                   (hard_force, _EVENT["HARD_FORCE"]),
+                   (hard_torque, _EVENT["HARD_TORQUE"]),
+                   (force_impulse, _EVENT["FORCE_IMPULSE"]),
+                   (torque_impulse_over, _EVENT["TORQUE_IMPULSE"]),
+                   (impact, _EVENT["IMPACT"]),
+                   (stale, _EVENT["WRENCH_STALE"]),
+                   (nonfinite, _EVENT["WRENCH_NONFINITE"]),
+                   (state_invalid, _EVENT["STATE_INVALID"]),
+                   (dt_invalid, _EVENT["DT_INVALID"]),
+                   (hold_timeout, _EVENT["HOLD_TIMEOUT"]))
     # jnp.select: the first true condition wins.
     level = _where(hard | state_invalid | dt_invalid | hold_timeout, _STOP,
                    _where(held, _HOLD, _where(impulse, _RETREAT, _where(impact, _IMPACT,
@@ -532,36 +561,39 @@ def gate(config: ShieldConfig, state: ShieldState, inputs: ShieldInput) -> GateR
 def _gate(config: ShieldConfig, k: _Constants, state: ShieldState, inputs: ShieldInput, now) -> GateResult:
     """`gate` with the constants and the clock passed in (`shield_step` casts the clock first)."""
     p = inputs.proposal
-    if type(p.present) is np.bool_ and not p.present:  # one sample, nothing arrived: `checked` is unused
-        finite = _TRUE
-    else:
-        finite = _schedule_finite(p.theta) & _finite(p.issued_s) & _finite(p.received_s)
-    age = now - p.issued_s
-    fresh = age <= k.stale_proposal_s
-    latency = p.received_s - p.issued_s
-    timing = (latency >= 0) & (latency <= k.service_timeout_s) & (p.received_s <= now)
     binding_in_range = (p.binding >= 0) & (p.binding < inputs.num_bindings)
     binding_unlocked = (state.binding < 0) | (state.stage < config.binding_lock_stage)
     binding_ok = p.binding_valid & binding_in_range & (binding_unlocked | (p.binding == state.binding))
     context_ok = (p.context_id == inputs.context_id) & (p.stage >= 0) & (p.stage < config.num_stages)
-    checked = (_bit(_not(finite), _REASON["NONFINITE"]) | _bit(_not(fresh), _REASON["STALE"])
-               | _bit(_not(timing), _REASON["TIMING"]) | _bit(_not(binding_ok), _REASON["BINDING"])
-               | _bit(_not(context_ok), _REASON["CONTEXT"]))
     cache = state.cache
     cache_age = now - cache.issued_s
     cache_fresh = cache.valid & (cache_age <= k.stale_proposal_s) & (cache.context_id == inputs.context_id)
     missing_reasons = _REASON["MISSING"] | _bit(cache.valid & _not(cache_fresh), _REASON["STALE"])
-    reasons = _where(p.present, checked, missing_reasons)
+    if type(p.present) is np.bool_ and not p.present:  # one sample, nothing arrived: `checked`, `age` unused
+        reasons, age = missing_reasons, None
+    else:
+        finite = _schedule_finite(p.theta) & _finite(p.issued_s) & _finite(p.received_s)
+        age = now - p.issued_s
+        fresh = age <= k.stale_proposal_s
+        latency = p.received_s - p.issued_s
+        timing = (latency >= 0) & (latency <= k.service_timeout_s) & (p.received_s <= now)
+        checked = _mask((_not(finite), _REASON["NONFINITE"]), (_not(fresh), _REASON["STALE"]),
+                        (_not(timing), _REASON["TIMING"]), (_not(binding_ok), _REASON["BINDING"]),
+                        (_not(context_ok), _REASON["CONTEXT"]))
+        reasons = _where(p.present, checked, missing_reasons)
     accepted = p.present & ((reasons == 0) | k.gate_off)
     latched = _not(p.present) & cache_fresh
-    new_cache = ProposalCache(valid=cache.valid | accepted,
-                              theta=_where_schedule(accepted, p.theta, cache.theta),
-                              binding=_where(accepted, p.binding, cache.binding),
-                              stage=_where(accepted, p.stage, cache.stage),
-                              recovery_cue=_where(accepted, p.recovery_cue, cache.recovery_cue),
-                              issued_s=_where(accepted, p.issued_s, cache.issued_s),
-                              context_id=_where(accepted, p.context_id, cache.context_id),
-                              source_id=_where(accepted, p.source_id, cache.source_id))
+    if accepted is _FALSE and type(cache.valid) is np.bool_:  # one sample, nothing accepted: the cache stays
+        new_cache = cache
+    else:
+        new_cache = ProposalCache(valid=cache.valid | accepted,
+                                  theta=_where_schedule(accepted, p.theta, cache.theta),
+                                  binding=_where(accepted, p.binding, cache.binding),
+                                  stage=_where(accepted, p.stage, cache.stage),
+                                  recovery_cue=_where(accepted, p.recovery_cue, cache.recovery_cue),
+                                  issued_s=_where(accepted, p.issued_s, cache.issued_s),
+                                  context_id=_where(accepted, p.context_id, cache.context_id),
+                                  source_id=_where(accepted, p.source_id, cache.source_id))
     return GateResult(accepted, latched, reasons, context_ok, binding_ok, new_cache,
                       _where(p.present, age, cache_age))
 
@@ -660,7 +692,7 @@ def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, 
     binding = _where(gated.accepted, proposal.binding, state.binding)
 
     # Alg. 2 and 3.
-    theta_pass = project(config, theta0, theta_prev, dt_s)
+    theta_pass, rho_pass = _project_and_margin(config, k, theta0, theta_prev, _column(dt_s))
     position_envelope = np.abs(position) + k.position_pad
     velocity_envelope = np.abs(velocity) + k.velocity_pad
     velocity_squared = velocity**2
@@ -668,12 +700,17 @@ def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, 
     tank = tank_update(config, theta_pass, theta_prev, state.tank_energy, credit, position_envelope,
                        velocity_envelope)
     theta = tank.theta
-    # The convex interpolation keeps the boxes and the (affine) margin; these two lines absorb rounding only.
-    if config.enable_box:
-        theta = clip_to_box(config, theta)
     rho = None  # the margin of theta, where it is known already
-    if config.enable_margin:
-        theta, rho = _fit_mass_to_margin_and_margin(k, theta, theta_prev, _column(dt_s))
+    if theta is theta_pass and rho_pass is not None:
+        # beta = 1 on a candidate that the projection only clipped: clipping it again and fitting its mass
+        # (no axis short) would hand back theta_pass and rho_pass unchanged.
+        rho = rho_pass
+    else:
+        # The convex interpolation keeps the boxes and the (affine) margin; these lines absorb rounding only.
+        if config.enable_box:
+            theta = clip_to_box(config, theta)
+        if config.enable_margin:
+            theta, rho = _fit_mass_to_margin_and_margin(k, theta, theta_prev, _column(dt_s))
     theta = _where_schedule(dt_ok, theta, theta_prev)
     if rho is None or dt_ok is not _TRUE:
         rho = margin(theta.mass, theta.damping, theta_prev.mass, dt_s)
@@ -692,11 +729,14 @@ def _shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, 
     wrench_finite = (governed.events & _EVENT["WRENCH_NONFINITE"]) == 0
     residual_valid = state.has_prev & state_ok & dt_ok & wrench_finite
     # fixed_parameter_residual(theta_prev, prev_position, prev_velocity, position, velocity, wrench, dt_s):
-    residual = _where(
-        residual_valid,
-        stored_prev - storage(theta_prev, state.prev_position, state.prev_velocity)
-        - dt_s * _dot(_where_axes(residual_valid, inputs.wrench, k.zeros6), velocity) + tank.damping_credit,
-        k.zero)
+    if residual_valid is _FALSE:  # one sample: the residual is 0 and its terms are unused
+        residual = k.zero
+    else:
+        residual = _where(
+            residual_valid,
+            stored_prev - storage(theta_prev, state.prev_position, state.prev_velocity)
+            - dt_s * _dot(_where_axes(residual_valid, inputs.wrench, k.zeros6), velocity) + tank.damping_credit,
+            k.zero)
     terminated = state.terminated | (mode == _STOP)
     source_id = _where(use_proposal, proposal.source_id, _where(use_latch, state.cache.source_id, _MINUS_ONE))
 
