@@ -163,7 +163,8 @@ def sample_input(config: ShieldConfig, key, state: ShieldState, time_s, measurem
         present=flags[2] >= 0.10, binding=binding.astype(jnp.int32),
         stage=jnp.where(flags[3] < 0.03, jnp.int32(config.num_stages),
                         jax.random.randint(keys[18], (), 0, config.num_stages, jnp.int32)),
-        recovery_cue=flags[4] < 0.10, theta=_corrupt(keys[23], Schedule(mass, damping, stiffness)), issued_s=issued.astype(dtype),
+        recovery_cue=flags[4] < 0.10, theta=_corrupt(keys[23], Schedule(mass, damping, stiffness)),
+        issued_s=issued.astype(dtype),
         received_s=(issued + latency).astype(dtype),
         context_id=jnp.where(flags[5] < 0.05, jnp.int32(CONTEXT_ID + 1), jnp.int32(CONTEXT_ID)),
         binding_valid=jax.random.uniform(keys[19]) >= 0.03, source_id=jnp.int32(2))

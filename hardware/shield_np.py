@@ -1,8 +1,8 @@
 """The PaCo shield in numpy, for the robot: `paco_jax/shield.py` name for name, imports no JAX.
 
 Owns the numpy port of the shield (`shield_init`, `missing_proposal`, `margin`, `clip_to_box`,
-`drop_short_mass_jumps`, `project`, `active_storage`, `damping_credit`, `tank_update`, `recovery`,
-`governor_step`, `gate`, `state_valid`, `storage`, `fixed_parameter_residual`, `shield_step`). Each function
+`drop_short_mass_jumps`, `fit_mass_to_margin`, `project`, `active_storage`, `damping_credit`, `tank_update`,
+`recovery`, `governor_step`, `gate`, `state_valid`, `storage`, `fixed_parameter_residual`, `shield_step`). Each function
 has the semantics and, as far as numpy allows, the order of floating-point operations of its JAX twin, so
 that `tests/test_parity.py` and `tests/test_golden.py` can hold the two together field by field. It shares
 `paco_jax.config` and `paco_jax.types` (neither imports JAX) and must never import `jax`, not even through
