@@ -42,6 +42,7 @@ def check_contract(config: ShieldConfig, prev: ShieldState, inputs: ShieldInput,
     theta, theta_prev = trace.theta, prev.theta
     dtype = theta.mass.dtype
     c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    # Finiteness by isfinite, never through a min/max: batched XLA on CPU was seen here to drop NaN in them.
     finite = (jnp.all(jnp.isfinite(theta.mass)) & jnp.all(jnp.isfinite(theta.damping))
               & jnp.all(jnp.isfinite(theta.stiffness)) & jnp.isfinite(new.tank_energy))
     in_box = (jnp.all((theta.mass >= c(config.mass_min)) & (theta.mass <= c(config.mass_max)))

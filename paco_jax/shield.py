@@ -10,7 +10,8 @@ Definitions the paper leaves open, fixed here:
 * Lateral force is |(Fx, Fy)| (z is the insertion axis); torque is |(Tx, Ty, Tz)|.
 * Impulse is a leaky integral with time constant T = `impulse_window_s` (1 s):
   J_k = exp(-dt/T) J_{k-1} + |f_k| dt, integrated over valid wrench samples only. A constant |f| drives J
-  to about |f| T, so 6 N s fires on a lateral load held near 6 N for a second or more.
+  to about |f| T, so 6 N s fires on a lateral load held near 6 N for a second or more (below the 15 N soft
+  threshold: a slow jam); 1.2 N m s needs a torque held above 1.2 N m, already past the 1 N m soft one.
 * Impact rate is |F_k - F_{k-1}| / dt over the three force axes, between consecutive samples that are both
   valid: the first valid sample after an invalid one has no reference and fires no impact.
 * Switching envelopes (A3) are x_bar = |x_k| + position_pad and v_bar = |v_k| + velocity_pad, so A3 holds
