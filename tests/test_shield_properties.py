@@ -142,18 +142,23 @@ def test_project_returns_a_schedule_inside_the_boxes_with_the_margin_for_any_fin
         assert rho_exact >= 2 * Fraction(config.d_margin) - 4 * eps * scale
 
 
+def _projected_box_case(data, dtype, config_name):
+    """A candidate and a previous schedule inside the box, a positive dt, and the projection's output."""
+    config = CONFIGS[config_name]
+    candidate = box_schedule(data, dtype, config)
+    prev = box_schedule(data, dtype, config)
+    dt = dtype.type(data.draw(st.one_of(within(dtype, 1e-4, 0.3), positive_dt(dtype))))
+    return config, candidate, prev, dt, numpy_schedule(PROJECT(config, candidate, prev, dt))
+
+
 @config_ids
 @PROPERTY_SETTINGS
 @given(data=st.data())
 def test_project_raises_damping_before_cutting_mass(dtype, config_name, data):
     """If raising damping within the box supports the mass jump, the mass is unchanged; otherwise damping is
     at the top of its box before any mass is cut."""
-    config = CONFIGS[config_name]
-    (_, mass_max), (_, damping_max), _ = box_arrays(config, dtype)
-    candidate = box_schedule(data, dtype, config)
-    prev = box_schedule(data, dtype, config)
-    dt = dtype.type(data.draw(st.one_of(within(dtype, 1e-4, 0.3), positive_dt(dtype))))
-    out = numpy_schedule(PROJECT(config, candidate, prev, dt))
+    config, candidate, prev, dt, out = _projected_box_case(data, dtype, config_name)
+    damping_max = box_arrays(config, dtype)[1][1]
     for axis in range(6):
         jump = Fraction(float(candidate.mass[axis])) - Fraction(float(prev.mass[axis]))
         needed = Fraction(config.d_margin) + jump / (2 * Fraction(float(dt)))  # damping that makes rho = 2 d_margin
@@ -171,12 +176,8 @@ def test_project_raises_damping_before_cutting_mass(dtype, config_name, data):
 def test_project_cuts_a_mass_jump_only_down_to_what_the_top_of_the_damping_box_supports(dtype, config_name, data):
     """When the mass is cut, it lands on M_prev + 2 dt (D_max - d_margin) (rho = 2 d_margin), up to rounding:
     the jump is reduced, not dropped."""
-    config = CONFIGS[config_name]
-    (_, mass_max), (_, damping_max), _ = box_arrays(config, dtype)
-    candidate = box_schedule(data, dtype, config)
-    prev = box_schedule(data, dtype, config)
-    dt = dtype.type(data.draw(st.one_of(within(dtype, 1e-4, 0.3), positive_dt(dtype))))
-    out = numpy_schedule(PROJECT(config, candidate, prev, dt))
+    config, candidate, prev, dt, out = _projected_box_case(data, dtype, config_name)
+    damping_max = box_arrays(config, dtype)[1][1]
     eps = float(np.finfo(dtype).eps)
     for axis in range(6):
         if out.mass[axis] < candidate.mass[axis]:
