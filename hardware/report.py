@@ -1,0 +1,373 @@
+"""Table 4 (the real-robot connector study) from a folder of trial records.
+
+Owns the per-method summary of recorded trials (`MethodSummary`), the paired lateral-error reduction of
+the reference method against each baseline (`PairedReduction`), the table built from them
+(`build_table4`, an `experiments.tables.Table`), its files (`format_table4`: CSV, Markdown, LaTeX) and the
+report command (`python -m hardware.report FOLDER`). It reads only what `hardware.recorder` writes and
+imports no JAX.
+
+Definitions (paper, Sec. Real-Robot Connector Insertion and Table "Balanced real-robot connector
+insertion results"):
+
+* Task succ.: the trial's outcome `task_success` (insertion depth reached, lateral error inside
+  tolerance, no safety termination), as k/n with a Wilson 95% interval. Phys. succ.: `physical_success`
+  (contact reached and held, the "Contact" column of the paper's brief table).
+* Lat. err. and Depth: the outcome's final lateral error and insertion depth, mean +- sample sd, in mm.
+* VLA update: accepted proposals (`accepted`, the gate passed a proposal received that sample) per second
+  of recorded trial, pooled over the method's trials (sum of accepted / sum of trial durations, a duration
+  being last minus first finite `time_s`); also as a mean count per trial.
+* Hard/soft viol.: samples whose governor event mask has a HARD_FORCE/HARD_TORQUE or a
+  SOFT_FORCE/SOFT_TORQUE bit.
+* VLA accept: accepted / present proposals. Guarded recovery: samples whose candidate is RECOVERY or
+  GOVERNOR / all samples.
+* Paired reduction: over trials with the same header `pair_id`, baseline final lateral error minus the
+  reference method's, in mm: mean with a Student-t 95% interval, and in how many pairs the reference was
+  lower.
+
+Cut trials (no footer: the recorder did not close) have no outcome. They are counted in the `Cut`
+column, named in the notes, and left out of the outcome columns and of the pairs (which are then counted
+as skipped); their samples still count in every sample column, so a violation in a cut trial is never
+hidden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from experiments.stats import rate_with_interval
+from experiments.tables import Table, git_revision, write_table
+from hardware.recorder import OUTCOME_FLAGS, OUTCOME_MEASURES, Trial, read_trial
+from paco_jax.config import CandidateKind, GovernorEvent
+
+TRIAL_SUFFIX = ".trial"
+METHOD_ORDER = ("nonsemantic_shield", "energy_tank", "paco")  # the paper's row order; others follow, sorted
+METHOD_LABELS = {"nonsemantic_shield": "Nonsemantic shielded controller", "energy_tank": "Energy-tank baseline",
+                 "paco": "PaCo-VLA"}
+REFERENCE_METHOD = "paco"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "experiments" / "results"
+
+_HARD = int(GovernorEvent.HARD_FORCE | GovernorEvent.HARD_TORQUE)
+_SOFT = int(GovernorEvent.SOFT_FORCE | GovernorEvent.SOFT_TORQUE)
+_GUARDED = (int(CandidateKind.RECOVERY), int(CandidateKind.GOVERNOR))
+# The sample fields the report reads, with the shape it needs.
+_NEEDED_FIELDS = {"time_s": [], "accepted": [], "proposal_present": [], "candidate": [], "governor_events": [],
+                  "deadline_overrun": []}
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodSummary:
+    method: str
+    trials: int  # every record of the method, cut or not
+    complete: int  # with an outcome
+    cut_files: tuple  # names of the cut records
+    task_successes: int  # of `complete`
+    physical_successes: int  # of `complete`
+    lateral_error_mean_mm: float  # over complete trials; NaN without any
+    lateral_error_sd_mm: float  # sample sd (ddof 1); NaN below 2 trials
+    depth_mean_mm: float
+    samples: int  # rows over all trials, cut ones included
+    duration_s: float  # summed trial durations
+    vla_accepted: int
+    vla_present: int
+    vla_update_rate_hz: float  # vla_accepted / duration_s
+    vla_updates_per_trial: float  # vla_accepted / trials
+    vla_accept_fraction: float  # vla_accepted / vla_present; NaN without proposals
+    guarded_recovery_fraction: float  # RECOVERY or GOVERNOR candidates / samples
+    hard_violation_samples: int
+    soft_violation_samples: int
+    deadline_overruns: int
+    nonfinite_rows: int
+    discarded_bytes: int
+
+    @property
+    def cut(self) -> int:
+        return len(self.cut_files)
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedReduction:
+    reference: str
+    baseline: str
+    pairs: int  # pair ids with a complete trial of both methods
+    reference_lower: int  # pairs where the reference's final lateral error is strictly lower
+    mean_reduction_mm: float  # mean of (baseline - reference) final lateral error
+    ci_low_mm: float  # Student-t 95% interval of the mean; NaN below 2 pairs
+    ci_high_mm: float
+    skipped_cut: int  # pair ids present in both methods where one of the two trials is cut
+
+
+# --- loading ---------------------------------------------------------------------------------------------
+
+def load_trials(folder) -> list:
+    """Every `*.trial` record under `folder` (recursively), read with `read_trial`.
+
+    Raises FileNotFoundError / NotADirectoryError for a bad folder, and ValueError naming the path when
+    there are no records, a record lacks a method, its schema differs from the first record's or lacks a
+    field the report reads, or a complete record's outcome lacks a key."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"{folder}: no such folder of trial records")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"{folder}: not a folder of trial records")
+    paths = sorted(folder.rglob(f"*{TRIAL_SUFFIX}"))
+    if not paths:
+        raise ValueError(f"{folder}: no trial records (*{TRIAL_SUFFIX}) in it")
+    trials = [read_trial(path) for path in paths]
+    first = trials[0]
+    for trial in trials:
+        _check_trial(trial, first)
+    return trials
+
+
+def _check_trial(trial: Trial, first: Trial):
+    if not (isinstance(trial.header.get("method"), str) and trial.header["method"]):
+        raise ValueError(f"{trial.path}: header has no method")
+    if trial.header["schema"] != first.header["schema"]:
+        ours = {name: rest for name, *rest in trial.header["schema"]}
+        theirs = {name: rest for name, *rest in first.header["schema"]}
+        differing = sorted(name for name in set(ours) | set(theirs) if ours.get(name) != theirs.get(name))
+        raise ValueError(f"{trial.path}: sample schema differs from {first.path} in fields {differing or '(order)'}")
+    schema = {name: shape for name, shape, *_ in trial.header["schema"]}
+    for name, shape in _NEEDED_FIELDS.items():
+        if schema.get(name) != shape:
+            raise ValueError(f"{trial.path}: schema field {name!r} missing or not of shape {tuple(shape)}")
+    if trial.outcome is not None:
+        for key in OUTCOME_FLAGS + OUTCOME_MEASURES:
+            if key not in trial.outcome:
+                raise ValueError(f"{trial.path}: outcome has no {key!r}")
+
+
+# --- statistics ------------------------------------------------------------------------------------------
+
+def _mean_sd(values) -> tuple:
+    values = np.asarray(values, dtype=np.float64)
+    mean = float(values.mean()) if len(values) else math.nan
+    sd = float(values.std(ddof=1)) if len(values) >= 2 else math.nan
+    return mean, sd
+
+
+def _duration_s(time_s: np.ndarray) -> float:
+    finite = time_s[np.isfinite(time_s)]
+    return float(finite.max() - finite.min()) if len(finite) else 0.0
+
+
+def _ratio(numerator, denominator) -> float:
+    return numerator / denominator if denominator else math.nan
+
+
+def summarise_method(method: str, trials: Sequence[Trial]) -> MethodSummary:
+    """The Table 4 row of one method's trials (see the module docstring for each definition)."""
+    complete = [trial for trial in trials if not trial.cut]
+    errors_mm = [1e3 * trial.outcome["final_lateral_error_m"] for trial in complete]
+    depths_mm = [1e3 * trial.outcome["final_depth_m"] for trial in complete]
+    error_mean, error_sd = _mean_sd(errors_mm)
+    depth_mean, _ = _mean_sd(depths_mm)
+    samples = sum(trial.num_samples for trial in trials)
+    duration = sum(_duration_s(trial.samples["time_s"]) for trial in trials)
+    accepted = sum(int(np.count_nonzero(trial.samples["accepted"])) for trial in trials)
+    present = sum(int(np.count_nonzero(trial.samples["proposal_present"])) for trial in trials)
+    guarded = sum(int(np.count_nonzero(np.isin(trial.samples["candidate"], _GUARDED))) for trial in trials)
+    events = [trial.samples["governor_events"] for trial in trials]
+    return MethodSummary(
+        method=method, trials=len(trials), complete=len(complete),
+        cut_files=tuple(trial.path.name for trial in trials if trial.cut),
+        task_successes=sum(bool(trial.outcome["task_success"]) for trial in complete),
+        physical_successes=sum(bool(trial.outcome["physical_success"]) for trial in complete),
+        lateral_error_mean_mm=error_mean, lateral_error_sd_mm=error_sd, depth_mean_mm=depth_mean,
+        samples=samples, duration_s=duration, vla_accepted=accepted, vla_present=present,
+        vla_update_rate_hz=_ratio(accepted, duration), vla_updates_per_trial=_ratio(accepted, len(trials)),
+        vla_accept_fraction=_ratio(accepted, present), guarded_recovery_fraction=_ratio(guarded, samples),
+        hard_violation_samples=sum(int(np.count_nonzero(e & _HARD)) for e in events),
+        soft_violation_samples=sum(int(np.count_nonzero(e & _SOFT)) for e in events),
+        deadline_overruns=sum(int(np.count_nonzero(trial.samples["deadline_overrun"])) for trial in trials),
+        nonfinite_rows=sum(int(np.count_nonzero(trial.samples["nonfinite_mask"])) for trial in trials),
+        discarded_bytes=sum(trial.discarded_bytes for trial in trials),
+    )
+
+
+def group_by_method(trials: Sequence[Trial]) -> dict:
+    """method -> its trials, methods in the paper's order first, then any others sorted."""
+    methods = sorted({trial.method for trial in trials},
+                     key=lambda m: (METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER), m))
+    return {method: [trial for trial in trials if trial.method == method] for method in methods}
+
+
+def _by_pair_id(trials: Sequence[Trial]) -> dict:
+    paired = {}
+    for trial in trials:
+        pair_id = trial.header.get("pair_id")
+        if pair_id is None:
+            continue
+        if pair_id in paired:
+            raise ValueError(f"{trial.path}: pair_id {pair_id!r} of method {trial.method!r} is also used by "
+                             f"{paired[pair_id].path}")
+        paired[pair_id] = trial
+    return paired
+
+
+def t_quantile_975(df: int) -> float:
+    """The 97.5% quantile of Student's t with `df` degrees of freedom (bisection on the CDF)."""
+    if not (isinstance(df, int) and df >= 1):
+        raise ValueError(f"t_quantile_975: df must be an integer >= 1, got {df}")
+    low, high = 0.0, 1000.0  # t_0.975 is 12.71 at df = 1 and falls with df
+    for _ in range(200):
+        middle = 0.5 * (low + high)
+        if _t_cdf(middle, df) < 0.975:
+            low = middle
+        else:
+            high = middle
+    return 0.5 * (low + high)
+
+
+def _t_cdf(t: float, df: int) -> float:
+    """P(T <= t) for t >= 0: 1 - I_x(df/2, 1/2) / 2 with x = df / (df + t^2)."""
+    x = df / (df + t * t)
+    return 1.0 - 0.5 * _regularised_incomplete_beta(x, 0.5 * df, 0.5)
+
+
+def _regularised_incomplete_beta(x: float, a: float, b: float) -> float:
+    """I_x(a, b) by its continued fraction (modified Lentz), using the symmetry where it converges slowly."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    if x > (a + 1.0) / (a + b + 2.0):
+        return 1.0 - _regularised_incomplete_beta(1.0 - x, b, a)
+    log_front = a * math.log(x) + b * math.log1p(-x) - (math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b))
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    fraction = d
+    for m in range(1, 500):
+        for numerator in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                          -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + numerator * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            fraction *= c * d
+        if abs(c * d - 1.0) < 1e-15:
+            break
+    return math.exp(log_front) * fraction / a
+
+
+def paired_reduction(reference: Sequence[Trial], baseline: Sequence[Trial]) -> PairedReduction:
+    """Baseline minus reference final lateral error (mm) over trials matched by header `pair_id`."""
+    ours, theirs = _by_pair_id(reference), _by_pair_id(baseline)
+    shared = sorted(set(ours) & set(theirs), key=repr)
+    complete = [pair_id for pair_id in shared if not ours[pair_id].cut and not theirs[pair_id].cut]
+    reductions = np.array([1e3 * (theirs[p].outcome["final_lateral_error_m"] - ours[p].outcome["final_lateral_error_m"])
+                           for p in complete], dtype=np.float64)
+    mean, sd = _mean_sd(reductions)
+    if len(reductions) >= 2:
+        half = t_quantile_975(len(reductions) - 1) * sd / math.sqrt(len(reductions))
+        low, high = mean - half, mean + half
+    else:
+        low = high = math.nan
+    reference_method = reference[0].method if reference else REFERENCE_METHOD
+    return PairedReduction(reference=reference_method, baseline=baseline[0].method if baseline else "",
+                           pairs=len(reductions), reference_lower=int(np.count_nonzero(reductions > 0)),
+                           mean_reduction_mm=mean, ci_low_mm=low, ci_high_mm=high,
+                           skipped_cut=len(shared) - len(complete))
+
+
+# --- the table -------------------------------------------------------------------------------------------
+
+COLUMNS = ["Method", "Trials", "Cut", "Task succ.", "Phys. succ.", "Lat. err. (mm)", "Depth (mm)",
+           "VLA update (Hz)", "VLA updates/trial", "Hard/soft viol. (samples)", "VLA accept", "Guarded recovery",
+           "Paired lat.-err. reduction (mm)"]
+
+
+def _number(value: float, digits: int) -> str:
+    return f"{value:.{digits}f}" if math.isfinite(value) else "n/a"
+
+
+def _rate_cell(successes: int, trials: int) -> str:
+    return f"{successes}/{trials} ({rate_with_interval(successes, trials)})" if trials else "0/0"
+
+
+def _pair_cell(pair: Optional[PairedReduction], is_reference: bool) -> str:
+    if is_reference:
+        return "reference"
+    if pair is None or pair.pairs == 0:
+        return "no pairs" + (f" ({pair.skipped_cut} skipped: cut)" if pair and pair.skipped_cut else "")
+    interval = (f" [{pair.ci_low_mm:.3f}, {pair.ci_high_mm:.3f}]" if math.isfinite(pair.ci_low_mm) else "")
+    skipped = f", {pair.skipped_cut} skipped (cut)" if pair.skipped_cut else ""
+    return (f"{pair.mean_reduction_mm:.3f}{interval}; lower in {pair.reference_lower}/{pair.pairs} pairs"
+            f"{skipped}")
+
+
+def table4_rows(summaries: Sequence[MethodSummary], pairs: dict, reference: str) -> list:
+    """One row of cells per method, in `COLUMNS` order; `pairs` maps a baseline method to its reduction."""
+    rows = []
+    for s in summaries:
+        rows.append([
+            METHOD_LABELS.get(s.method, s.method), str(s.trials), str(s.cut),
+            _rate_cell(s.task_successes, s.complete), _rate_cell(s.physical_successes, s.complete),
+            f"{_number(s.lateral_error_mean_mm, 3)} ± {_number(s.lateral_error_sd_mm, 3)}",
+            _number(s.depth_mean_mm, 3), _number(s.vla_update_rate_hz, 1), _number(s.vla_updates_per_trial, 1),
+            f"{s.hard_violation_samples}/{s.soft_violation_samples}", _number(s.vla_accept_fraction, 3),
+            _number(s.guarded_recovery_fraction, 3), _pair_cell(pairs.get(s.method), s.method == reference),
+        ])
+    return rows
+
+
+def build_table4(folder, *, reference: str = REFERENCE_METHOD) -> Table:
+    """Table 4 from the records under `folder`: one row per header `method`, paired reductions of
+    `reference` against every other method (no pairs column values when `reference` has no trials)."""
+    trials = load_trials(folder)
+    groups = group_by_method(trials)
+    summaries = [summarise_method(method, group) for method, group in groups.items()]
+    pairs = ({method: paired_reduction(groups[reference], group) for method, group in groups.items()
+              if method != reference} if reference in groups else {})
+    notes = [f"{len(trials)} records under {folder}; outcome columns over complete trials, sample columns "
+             f"over all (cut ones included)."]
+    for s in summaries:
+        if s.cut:
+            notes.append(f"{METHOD_LABELS.get(s.method, s.method)}: {s.cut} cut (no outcome): "
+                         f"{', '.join(s.cut_files)}.")
+        if s.discarded_bytes or s.nonfinite_rows or s.deadline_overruns:
+            notes.append(f"{METHOD_LABELS.get(s.method, s.method)}: {s.discarded_bytes} torn bytes discarded, "
+                         f"{s.nonfinite_rows} rows with non-finite values, {s.deadline_overruns} deadline overruns.")
+    notes.append(f"Hard/soft force/torque threshold violations across all {len(trials)} trials: "
+                 f"{sum(s.hard_violation_samples for s in summaries)}/{sum(s.soft_violation_samples for s in summaries)} "
+                 f"samples.")
+    if reference not in groups:
+        notes.append(f"No trials of the reference method {reference!r}: no paired reductions.")
+    trial_revisions = sorted({str(trial.header.get("git", "unknown")) for trial in trials})
+    provenance = {"git": git_revision(), "trial_git": ", ".join(trial_revisions), "folder": str(folder),
+                  "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+                  "utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+    return Table(name="table4_real_robot", title="Table 4: real-robot connector insertion (recorded trials)",
+                 columns=list(COLUMNS), rows=table4_rows(summaries, pairs, reference), provenance=provenance,
+                 notes=notes)
+
+
+def format_table4(table: Table, out_dir) -> list:
+    """Write the table as `<name>.csv`, `.md` and `.tex` into `out_dir`; return the paths."""
+    return write_table(table, Path(out_dir))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hardware.report", description=__doc__.splitlines()[0])
+    parser.add_argument("folder", type=Path, help="folder of *.trial records (searched recursively)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
+    parser.add_argument("--reference", default=REFERENCE_METHOD, help="method the paired reductions are for")
+    args = parser.parse_args(argv)
+    table = build_table4(args.folder, reference=args.reference)
+    print(table.markdown())
+    for path in format_table4(table, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
