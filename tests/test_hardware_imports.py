@@ -11,6 +11,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 PROBE = """
 import sys
 import hardware.shield_np, hardware.admittance_np
+import hardware.kwr75b, hardware.ft_emulator, hardware.calibration
 import hardware.recorder, hardware.report
 from paco_jax.config import ShieldConfig
 config = ShieldConfig()
