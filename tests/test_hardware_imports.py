@@ -12,6 +12,7 @@ PROBE = """
 import sys
 import hardware.shield_np, hardware.admittance_np
 import hardware.kwr75b, hardware.ft_emulator, hardware.calibration
+import hardware.aubo, hardware.aubo_emulator
 import hardware.recorder, hardware.report
 from paco_jax.config import ShieldConfig
 config = ShieldConfig()
