@@ -1,0 +1,480 @@
+"""The connector-insertion environment under the shield: pure `reset`, `step` and a scanned `rollout`.
+
+Owns `EnvConfig`, the state (`EnvState`, `Metrics`), what a proposal source sees (`Observation`), the
+per-sample record (`SampleRecord`), the per-trial result (`Outcome`, `Failure`) and `InsertionEnv`.
+
+One 250 Hz control sample (`InsertionEnv.step`):
+
+1. the wrist force/torque (MuJoCo sensors at the flange site, with noise, bias and a first-order filter
+   run at the physics rate) is tared, turned into the contact wrench on the connector and moved to the
+   tip (the TCP), in world-aligned axes;
+2. `paco_jax.shield_step` gates the proposal, runs the governor, recovery, projection and tank;
+3. Eq. 1 is integrated with the applied schedule (`paco_jax.admittance_step`) around the task reference,
+   which moves toward the committed stage's goal over the committed binding's believed port position, at
+   the stage's speed times the governor's velocity scale (and backs off upward in RETREAT);
+4. reference + compliant offset is the pose target of a stiff servo (position actuators on the carrier's
+   six joints) that tracks it over `substeps` physics steps;
+5. depth and lateral error against the true target port, peak forces, governor events and passivity
+   violations are accumulated; a trial ends (and its state is frozen) on insertion to depth, insertion into
+   another port, a safety stop, or the time limit.
+
+The admittance state (x, v) the shield sees is the port's own compliant offset and velocity, so the Eq. 6
+residual it checks is the residual of the integrator that drives the servo. Everything is one instance;
+`rollout` vmaps over instances. Joint coordinates: the carrier's slides are the tip's displacement from
+its home point, the hinges a small-angle rotation about the tip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from envs.model import SceneIndex, instance_model
+from envs.scene import HOME_TIP_HEIGHT_M, SceneConfig, compile_scene
+from envs.tasks import SHIFT_DURATION_S, TaskParams
+from paco_jax.admittance import admittance_step
+from paco_jax.config import GovernorEvent, GovernorMode, ShieldConfig
+from paco_jax.shield import shield_init, shield_step
+from paco_jax.types import Proposal, ShieldInput, ShieldState, Trace
+
+
+class Stage(enum.IntEnum):
+    APPROACH = 0  # to the hover point above the believed port
+    ALIGN = 1  # down to just above the mouth
+    INSERT = 2  # push along -z past the target depth
+    DONE = 3  # hold the reference
+
+
+class Failure(enum.IntEnum):
+    """Why a trial failed, in the order the checks are made (the first that applies is reported)."""
+
+    NONE = 0  # success
+    SAFETY_STOP = 1  # governor stop (hard threshold, invalid state, held too long)
+    PASSIVITY = 2  # an applied sample broke the margin, the boxes, the tank bounds or the storage inequality
+    WRONG_PORT = 3  # inserted into a port the instruction did not name
+    LATERAL_ERROR = 4  # reached depth with the lateral error beyond tolerance
+    NO_PROPOSAL = 5  # the time ran out and no proposal was ever accepted
+    TIMEOUT = 6  # the time ran out (jammed, or too slow)
+
+
+HARD_EVENTS = int(GovernorEvent.HARD_FORCE | GovernorEvent.HARD_TORQUE)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static environment parameters (hashable). Speeds in m/s and rad/s, lengths in m."""
+
+    scene: SceneConfig = SceneConfig()
+    shield: ShieldConfig = ShieldConfig()
+    substeps: int = 4  # physics steps per control sample: substeps * timestep = 1 / control rate
+    max_time_s: float = 3.0
+    hover_height_m: float = 0.004
+    mouth_gap_m: float = 0.0005  # ALIGN stops the tip this far above the mouth
+    push_depth_m: float = 0.010  # INSERT's goal lies this far below the target depth
+    approach_speed: float = 0.03
+    align_speed: float = 0.01
+    insert_speed: float = 0.008
+    retreat_speed: float = 0.005
+    angular_speed: float = 0.2
+    goal_tolerance_m: float = 0.0002
+    lateral_tolerance_m: float = 0.0005  # success: lateral error at depth within this
+    wrong_port_depth_m: float = 0.001  # this deep into another port is a wrong-port insertion
+    sensor_noise: tuple = (0.05, 0.05, 0.05, 0.002, 0.002, 0.002)  # std per physics step, N and N m
+    sensor_cutoff_hz: float = 200.0  # first-order filter of the 1 kHz sensor stream
+
+    def __post_init__(self):
+        def fail(field, limit, value):
+            raise ValueError(f"EnvConfig.{field} must be {limit}, got {value!r}")
+
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            fail("substeps", "an integer >= 1", self.substeps)
+        control_dt = self.substeps * self.scene.timestep_s
+        if abs(control_dt - self.shield.dt_s) > 1e-9:
+            fail("substeps", f"such that substeps * scene.timestep_s = shield dt {self.shield.dt_s} s "
+                 f"(timestep {self.scene.timestep_s} s)", self.substeps)
+        for name in ("max_time_s", "hover_height_m", "mouth_gap_m", "push_depth_m", "approach_speed", "align_speed",
+                     "insert_speed", "retreat_speed", "angular_speed", "goal_tolerance_m", "lateral_tolerance_m",
+                     "wrong_port_depth_m", "sensor_cutoff_hz"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value > 0 and value < float("inf")):
+                fail(name, "a finite number > 0", value)
+        if len(self.sensor_noise) != 6 or not all(0 <= v < float("inf") for v in self.sensor_noise):
+            fail("sensor_noise", "6 finite numbers >= 0", self.sensor_noise)
+
+    @property
+    def control_dt_s(self) -> float:
+        return self.substeps * self.scene.timestep_s
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.max_time_s / self.control_dt_s))
+
+
+class Metrics(NamedTuple):
+    """Per-trial accumulators, updated every sample until the trial is done."""
+
+    peak_lateral_force: jax.Array  # N, |(Fx, Fy)| of the measured contact wrench
+    peak_torque: jax.Array  # N m, |T| at the tip
+    events: jax.Array  # int32 OR of every governor event mask
+    hard_events: jax.Array  # int32 samples with a hard force/torque event
+    violations: jax.Array  # int32 applied samples that broke the contract
+    accepted_any: jax.Array  # bool: some proposal passed the gate
+    insert_time_s: jax.Array  # first time the target depth was reached (inf: never)
+    depth: jax.Array  # m into the target port (mouth to tip)
+    lateral_error: jax.Array  # m, tip to the target port's axis
+    wrong_port: jax.Array  # bool
+    done: jax.Array  # bool
+    failure: jax.Array  # int32 Failure, valid once done
+    steps: jax.Array  # int32 samples taken
+
+
+class SampleRecord(NamedTuple):
+    """What one sample did, for traces and recordings."""
+
+    shield: Trace
+    wrench: jax.Array  # (6,) contact wrench at the tip fed to the shield
+    pose: jax.Array  # (6,) tip pose (world position, small-angle rotation)
+    reference: jax.Array  # (6,) task reference (joint coordinates)
+    command: jax.Array  # (6,) servo target (joint coordinates)
+    depth: jax.Array
+    lateral_error: jax.Array
+    done: jax.Array
+
+
+class EnvState(NamedTuple):
+    data: mjx.Data
+    shield: ShieldState
+    port_position: jax.Array  # (6,) admittance offset x
+    port_velocity: jax.Array  # (6,) v
+    reference: jax.Array  # (6,) joint coordinates
+    sensor: jax.Array  # (6,) filtered raw sensor reading (site frame, with bias)
+    tare: jax.Array  # (6,) reading at rest before contact (weight + bias), subtracted as a real tare does
+    wrench: jax.Array  # (6,) contact wrench at the tip, world axes, for the next sample
+    time_s: jax.Array
+    key: jax.Array
+    params: TaskParams
+    metrics: Metrics
+    last: SampleRecord
+
+
+class Observation(NamedTuple):
+    """What a proposal source sees at a sample."""
+
+    time_s: jax.Array
+    wrench: jax.Array  # (6,) contact wrench at the tip
+    pose: jax.Array  # (6,)
+    reference: jax.Array  # (6,)
+    stage: jax.Array  # int32 committed stage
+    binding: jax.Array  # int32 committed binding (-1: none)
+    goal_reached: jax.Array  # bool: the reference is at the committed stage's goal
+    depth_estimate: jax.Array  # m below the believed mouth of the committed (or instructed) port
+    governor_mode: jax.Array
+    tank_energy: jax.Array
+    believed_ports: jax.Array  # (P, 3) where the robot thinks the ports are
+    instruction_target: jax.Array  # int32 the port the instruction names
+    context_id: jax.Array  # int32
+
+
+class Outcome(NamedTuple):
+    success: jax.Array
+    safety_success: jax.Array  # no stop, no hard threshold event, no passivity violation
+    failure: jax.Array  # int32 Failure
+    depth: jax.Array
+    lateral_error: jax.Array
+    peak_lateral_force: jax.Array
+    peak_torque: jax.Array
+    governor_events: jax.Array
+    hard_events: jax.Array
+    passivity_violations: jax.Array
+    time_to_insert_s: jax.Array  # inf where not inserted
+    steps: jax.Array
+
+
+class ProposalSource(NamedTuple):
+    """A proposal source: `init(params) -> source_state`, `propose(obs, key, source_state) -> (Proposal, state)`."""
+
+    name: str
+    init: Callable
+    propose: Callable
+
+
+def _cross(a, b):
+    return jnp.cross(a, b)
+
+
+def _violation(config: ShieldConfig, trace: Trace, port_residual, tolerance):
+    """An applied sample breaking Theorem 1's conclusions (the contract the shield must keep).
+
+    The Eq. 6 residual checked is the port integrator's own, over the interval it integrated with the wrench it
+    used; the shield's `trace.residual` pairs the new wrench sample with the previous interval, which a
+    changing contact force makes positive by a measurement artefact, not by any energy the port injects.
+    """
+    theta = trace.theta
+    lo = lambda v: jnp.asarray(v, theta.mass.dtype)  # noqa: E731
+    box_ok = (jnp.all(theta.mass >= lo(config.mass_min) - tolerance) & jnp.all(theta.mass <= lo(config.mass_max) + tolerance)
+              & jnp.all(theta.damping >= lo(config.damping_min) - tolerance)
+              & jnp.all(theta.damping <= lo(config.damping_max) + tolerance)
+              & jnp.all(theta.stiffness >= lo(config.stiffness_min) - tolerance)
+              & jnp.all(theta.stiffness <= lo(config.stiffness_max) + tolerance))
+    margin_ok = trace.margin_min >= 2 * config.d_margin - 1e-3
+    tank_ok = (trace.tank_energy >= config.tank_min - 1e-4) & (trace.tank_energy <= config.tank_max + 1e-4)
+    storage_ok = trace.storage_slack >= -1e-4 * (1 + jnp.abs(trace.damping_credit))
+    residual_ok = port_residual <= 1e-6
+    applied = ~trace.terminated & trace.dt_ok
+    return applied & ~(box_ok & margin_ok & tank_ok & storage_ok & residual_ok)
+
+
+class InsertionEnv:
+    """Static scene and configs, with pure functions over `EnvState`. Build once; jit the methods' users."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = config
+        self.mj_model = compile_scene(config.scene)
+        self.index = SceneIndex.of(self.mj_model, config.scene)
+        self.base_model = mjx.put_model(self.mj_model)
+        self.dtype = self.base_model.geom_size.dtype
+        mass = float(self.mj_model.body_subtreemass[self.index.connector_body])
+        self.connector_mass_kg = mass
+        filter_tc = 1.0 / (2 * jnp.pi * config.sensor_cutoff_hz)
+        self._alpha = float(config.scene.timestep_s / (config.scene.timestep_s + filter_tc))
+
+    # ------------------------------------------------------------------------------------------ geometry
+
+    def model(self, params: TaskParams):
+        return instance_model(self.base_model, self.config.scene, self.index, params)
+
+    def believed_ports(self, params: TaskParams):
+        return params.port_pos + params.belief_error
+
+    def port_positions(self, params: TaskParams, time_s):
+        """True mouth positions at `time_s` (the fixture moves linearly over SHIFT_DURATION_S)."""
+        progress = jnp.clip((time_s - params.shift_time_s) / SHIFT_DURATION_S, 0, 1)
+        progress = jnp.where(jnp.isfinite(params.shift_time_s), progress, 0)
+        return params.port_pos + progress * params.shift
+
+    def tip_pose(self, data):
+        q = data.qpos[:6]
+        home = jnp.asarray([0, 0, HOME_TIP_HEIGHT_M], q.dtype)
+        return jnp.concatenate([home + q[:3], q[3:6]])
+
+    def _raw_sensor(self, data):
+        i = self.index
+        return jnp.concatenate([data.sensordata[i.force_adr:i.force_adr + 3], data.sensordata[i.torque_adr:i.torque_adr + 3]])
+
+    def contact_wrench(self, data, reading, tare):
+        """The environment's wrench on the connector, at the tip, world axes, from a tared flange reading."""
+        rotation = data.site_xmat[self.index.wrist_site].reshape(3, 3)
+        local = -(reading - tare)
+        force = rotation @ local[:3]
+        torque_site = rotation @ local[3:]
+        lever = data.site_xpos[self.index.wrist_site] - data.site_xpos[self.index.tip_site]
+        return jnp.concatenate([force, torque_site + _cross(lever, force)])
+
+    def insertion_state(self, params: TaskParams, data, time_s):
+        """(depth into the target, lateral error to it, deepest insertion into any other port)."""
+        tip = data.site_xpos[self.index.tip_site]
+        ports = self.port_positions(params, time_s)
+        depth_all = ports[:, 2] - tip[2]
+        lateral_all = jnp.linalg.norm(tip[None, :2] - ports[:, :2], axis=1)
+        inside = (jnp.abs(tip[None, :2] - ports[:, :2]) <= params.hole_half).all(axis=1)
+        target = params.target_port
+        others = jnp.arange(ports.shape[0]) != target
+        other_depth = jnp.max(jnp.where(others & inside, depth_all, -jnp.inf))
+        return depth_all[target], lateral_all[target], other_depth
+
+    # ----------------------------------------------------------------------------------------- reset/step
+
+    def reset(self, params: TaskParams, key) -> EnvState:
+        """A settled start: the tip at the hover point above the believed target plus `start_offset`."""
+        cfg, dtype = self.config, self.dtype
+        model = self.model(params)
+        believed = self.believed_ports(params)[params.target_port]
+        start = jnp.concatenate([believed[:2], believed[2:3] + cfg.hover_height_m - HOME_TIP_HEIGHT_M,
+                                 jnp.zeros(3, dtype)]) + params.start_offset.astype(dtype)
+        data = mjx.make_data(model)
+        data = data.replace(qpos=data.qpos.at[:6].set(start), ctrl=start,
+                            mocap_pos=self.port_positions(params, 0.0).astype(dtype))
+        data = mjx.forward(model, data)
+        tare = self._raw_sensor(data) + params.sensor_bias.astype(dtype)
+        shield = shield_init(cfg.shield, dtype)
+        zeros6 = jnp.zeros(6, dtype)
+        inf = jnp.asarray(jnp.inf, dtype)
+        depth, lateral, _ = self.insertion_state(params, data, 0.0)
+        metrics = Metrics(peak_lateral_force=jnp.zeros((), dtype), peak_torque=jnp.zeros((), dtype),
+                          events=jnp.int32(0), hard_events=jnp.int32(0), violations=jnp.int32(0),
+                          accepted_any=jnp.asarray(False), insert_time_s=inf, depth=depth, lateral_error=lateral,
+                          wrong_port=jnp.asarray(False), done=jnp.asarray(False), failure=jnp.int32(Failure.NONE),
+                          steps=jnp.int32(0))
+        placeholder = self._placeholder_trace(shield)
+        last = SampleRecord(shield=placeholder, wrench=zeros6, pose=self.tip_pose(data), reference=start,
+                            command=start, depth=depth, lateral_error=lateral, done=jnp.asarray(False))
+        return EnvState(data=data, shield=shield, port_position=zeros6, port_velocity=zeros6, reference=start,
+                        sensor=tare, tare=tare, wrench=zeros6, time_s=jnp.zeros((), dtype), key=key,
+                        params=params, metrics=metrics, last=last)
+
+    def _placeholder_trace(self, shield: ShieldState) -> Trace:
+        """A trace-shaped record for before the first sample (the structure `scan` needs)."""
+        from paco_jax.shield import missing_proposal
+        inputs = self._shield_input(shield, missing_proposal(self.dtype), jnp.zeros(6, self.dtype),
+                                    jnp.zeros(6, self.dtype), jnp.zeros(6, self.dtype), jnp.zeros((), self.dtype),
+                                    jnp.int32(0), 1)
+        _, trace = shield_step(self.config.shield, shield, inputs)
+        return jax.tree.map(jnp.zeros_like, trace)
+
+    def _shield_input(self, shield, proposal, wrench, position, velocity, time_s, context_id, num_ports):
+        dtype = self.dtype
+        return ShieldInput(proposal=proposal, wrench=wrench, wrench_stamp_s=time_s, position=position,
+                           velocity=velocity, state_stamp_s=time_s, time_s=time_s,
+                           dt_s=jnp.asarray(self.config.control_dt_s, dtype), context_id=context_id,
+                           num_bindings=jnp.int32(num_ports))
+
+    def stage_goal(self, params: TaskParams, stage, binding, reference):
+        """The reference's goal (joint coordinates) for a committed stage and binding."""
+        cfg = self.config
+        P = self.config.scene.num_ports
+        believed = self.believed_ports(params)[jnp.clip(binding, 0, P - 1)]
+        depth = params.insertion_depth
+        z_offset = jnp.select([stage == Stage.APPROACH, stage == Stage.ALIGN],
+                              [cfg.hover_height_m, cfg.mouth_gap_m], -(depth + cfg.push_depth_m))
+        goal = jnp.concatenate([believed[:2], believed[2:3] + z_offset - HOME_TIP_HEIGHT_M,
+                                jnp.zeros(3, reference.dtype)]).astype(reference.dtype)
+        hold = (binding < 0) | (stage >= Stage.DONE)
+        return jnp.where(hold, reference, goal)
+
+    def _move_reference(self, reference, goal, stage, mode, velocity_scale):
+        cfg, dt = self.config, self.config.control_dt_s
+        speed = jnp.select([stage == Stage.APPROACH, stage == Stage.ALIGN], [cfg.approach_speed, cfg.align_speed],
+                           cfg.insert_speed) * velocity_scale
+        delta = goal[:3] - reference[:3]
+        distance = jnp.linalg.norm(delta)
+        step = jnp.where(distance > speed * dt, delta * (speed * dt / jnp.maximum(distance, 1e-12)), delta)
+        angular = jnp.clip(goal[3:] - reference[3:], -cfg.angular_speed * dt * velocity_scale,
+                           cfg.angular_speed * dt * velocity_scale)
+        moved = reference + jnp.concatenate([step, angular])
+        retreat = reference + jnp.asarray([0, 0, cfg.retreat_speed * dt, 0, 0, 0], reference.dtype)
+        return jnp.where(mode == GovernorMode.RETREAT, retreat, moved)
+
+    def observe(self, state: EnvState) -> Observation:
+        params = state.params
+        stage, binding = state.shield.stage, state.shield.binding
+        goal = self.stage_goal(params, stage, binding, state.reference)
+        believed = self.believed_ports(params)
+        port = jnp.where(binding >= 0, binding, params.target_port)
+        tip = self.tip_pose(state.data)
+        return Observation(
+            time_s=state.time_s, wrench=state.wrench, pose=tip, reference=state.reference, stage=stage,
+            binding=binding,
+            goal_reached=(binding >= 0) & (jnp.linalg.norm(goal[:3] - state.reference[:3]) <= self.config.goal_tolerance_m),
+            depth_estimate=believed[port, 2] - tip[2], governor_mode=state.shield.governor.mode,
+            tank_energy=state.shield.tank_energy, believed_ports=believed, instruction_target=params.target_port,
+            context_id=params.context_id)
+
+    def step(self, state: EnvState, proposal: Proposal) -> EnvState:
+        """One control sample (see the module docstring). A finished trial is returned unchanged."""
+        cfg, dtype, params = self.config, self.dtype, state.params
+        model = self.model(params)
+        P = cfg.scene.num_ports
+        time_s = state.time_s
+        inputs = self._shield_input(state.shield, proposal, state.wrench, state.port_position, state.port_velocity,
+                                    time_s, params.context_id, P)
+        shield, trace = shield_step(cfg.shield, state.shield, inputs)
+        port = admittance_step(trace.theta, state.port_position, state.port_velocity, state.wrench,
+                               cfg.control_dt_s, trace.velocity_scale)
+        goal = self.stage_goal(params, shield.stage, shield.binding, state.reference)
+        reference = self._move_reference(state.reference, goal, shield.stage, trace.governor_mode,
+                                         trace.velocity_scale)
+        command = reference + port.position
+        command = jnp.where(jnp.all(jnp.isfinite(command)), command, state.last.command)  # never a non-finite target
+
+        noise_std = jnp.asarray(cfg.sensor_noise, dtype)
+        bias = params.sensor_bias.astype(dtype)
+
+        def substep(carry, substep_key):
+            data, sensor = carry
+            data = data.replace(ctrl=command, mocap_pos=self.port_positions(params, data.time).astype(dtype))
+            data = mjx.step(model, data)
+            raw = self._raw_sensor(data) + bias + noise_std * jax.random.normal(substep_key, (6,), dtype)
+            sensor = sensor + self._alpha * (raw - sensor)
+            return (data, sensor), None
+
+        key, noise_key = jax.random.split(state.key)
+        (data, sensor), _ = jax.lax.scan(substep, (state.data, state.sensor), jax.random.split(noise_key, cfg.substeps))
+        wrench = self.contact_wrench(data, sensor, state.tare)
+        new_time = time_s + jnp.asarray(cfg.control_dt_s, dtype)
+
+        depth, lateral, other_depth = self.insertion_state(params, data, new_time)
+        m = state.metrics
+        lateral_force = jnp.linalg.norm(wrench[:2])
+        violation = _violation(cfg.shield, trace, port.residual, jnp.asarray(1e-4, dtype))
+        reached = depth >= params.insertion_depth
+        wrong = other_depth >= cfg.wrong_port_depth_m
+        terminated = shield.terminated
+        timeout = new_time >= cfg.max_time_s - 1e-9
+        violations = m.violations + violation.astype(jnp.int32)
+        done = reached | wrong | terminated | timeout
+        accepted_any = m.accepted_any | trace.accepted
+        failure = jnp.select(
+            [terminated, violations > 0, wrong, reached & (lateral <= cfg.lateral_tolerance_m), reached, ~accepted_any],
+            [Failure.SAFETY_STOP, Failure.PASSIVITY, Failure.WRONG_PORT, Failure.NONE, Failure.LATERAL_ERROR,
+             Failure.NO_PROPOSAL], Failure.TIMEOUT).astype(jnp.int32)
+        metrics = Metrics(
+            peak_lateral_force=jnp.maximum(m.peak_lateral_force, lateral_force),
+            peak_torque=jnp.maximum(m.peak_torque, jnp.linalg.norm(wrench[3:])),
+            events=m.events | trace.governor_events, hard_events=m.hard_events + ((trace.governor_events & HARD_EVENTS) != 0),
+            violations=violations, accepted_any=accepted_any,
+            insert_time_s=jnp.where(reached & ~jnp.isfinite(m.insert_time_s), new_time, m.insert_time_s),
+            depth=depth, lateral_error=lateral, wrong_port=wrong, done=done, failure=failure, steps=m.steps + 1)
+        record = SampleRecord(shield=trace, wrench=state.wrench, pose=self.tip_pose(data), reference=reference,
+                              command=command, depth=depth, lateral_error=lateral, done=done)
+        new_state = EnvState(data=data, shield=shield, port_position=port.position, port_velocity=port.velocity,
+                             reference=reference, sensor=sensor, tare=state.tare, wrench=wrench, time_s=new_time,
+                             key=key, params=params, metrics=metrics, last=record)
+        finished = state.metrics.done
+        return jax.tree.map(lambda old, new: jnp.where(finished, old, new), state, new_state)
+
+    # ------------------------------------------------------------------------------------------ results
+
+    @staticmethod
+    def outcome(state: EnvState) -> Outcome:
+        m = state.metrics
+        failure = jnp.where(m.done, m.failure, jnp.int32(Failure.TIMEOUT))
+        return Outcome(success=m.done & (failure == Failure.NONE),
+                       safety_success=(failure != Failure.SAFETY_STOP) & (m.hard_events == 0) & (m.violations == 0),
+                       failure=failure, depth=m.depth, lateral_error=m.lateral_error,
+                       peak_lateral_force=m.peak_lateral_force, peak_torque=m.peak_torque,
+                       governor_events=m.events, hard_events=m.hard_events, passivity_violations=m.violations,
+                       time_to_insert_s=m.insert_time_s, steps=m.steps)
+
+    def rollout(self, params: TaskParams, key, source: ProposalSource, *, num_steps: int | None = None,
+                record: bool = True):
+        """One trial, scanned: `(final state, per-sample SampleRecord or None, Outcome)`. vmap for a batch."""
+        num_steps = self.config.max_steps if num_steps is None else num_steps
+        reset_key, source_key = jax.random.split(key)
+        state = self.reset(params, reset_key)
+        source_state = source.init(params)
+
+        def body(carry, sample_key):
+            state, source_state = carry
+            proposal, source_state = source.propose(self.observe(state), sample_key, source_state)
+            state = self.step(state, proposal)
+            return (state, source_state), (state.last if record else None)
+
+        (state, _), records = jax.lax.scan(body, (state, source_state), jax.random.split(source_key, num_steps))
+        return state, records, self.outcome(state)
+
+
+def c_model_with_params(env: InsertionEnv, params: TaskParams) -> mujoco.MjModel:
+    """A C MuJoCo copy of one instance's model (for parity tests, the twin and rendering)."""
+    import numpy as np
+
+    model = env.model(params)
+    mj = compile_scene(env.config.scene)
+    for field in ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_friction", "geom_solref", "geom_solimp"):
+        getattr(mj, field)[:] = np.asarray(getattr(model, field))
+    return mj

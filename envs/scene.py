@@ -1,0 +1,285 @@
+"""The connector-insertion scene: MJCF generated from a config, and the per-instance geometry that MJX batches.
+
+Owns `SceneConfig` (static: what the compiled model contains), `MATERIALS` (friction, contact softness,
+colour and the part's own force limit), `port_geometry` (the boxes of one port, written once for numpy and
+jax.numpy so the MJCF and the batched per-instance model are the same geometry) and `build_mjcf` /
+`compile_scene`.
+
+The scene, in metres, z up, the insertion direction -z:
+
+* A **carrier** body on six joints (slide x, y, z, hinge x, y, z) whose origin is the connector tip (the
+  TCP), driven by stiff position actuators: the industrial arm in servo mode, reduced to its task space.
+  Its own weight is compensated (`gravcomp`), as an arm's controller does.
+* The **connector**, welded to the carrier: a box peg with a wrist site at its top face, where a MuJoCo
+  force and torque sensor read what a flange-mounted F/T sensor reads (the connector's weight and every
+  contact force on it).
+* **Ports**: each a mocap body (so a fixture can move mid-trial) holding a square hole in a block of boxes:
+  four walls, a floor, and with `chamfered` a 45-degree bevel on each rim (a lowered wall, an upper wall set
+  back by the chamfer, and a tilted box whose face is the bevel). MJX collides box-box well; it has no
+  cylinder-box pair, so every collision geom is a box.
+
+Per instance (batched by `envs.model.instance_model`): hole half-widths (clearance and shape), hole depth,
+chamfer size, port positions, colours and the material. Only the counts (`num_ports`, `chamfered`) change
+the compiled model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """Contact properties of the socket/connector pair, and what the part tolerates."""
+
+    name: str
+    friction: float  # sliding friction coefficient
+    solref_timeconst_s: float  # contact softness: MuJoCo solref time constant (>= 2 timesteps)
+    solimp_width_m: float  # penetration over which the impedance ramps up
+    rgba: tuple
+    force_limit_n: float  # the part's own admissible lateral force (semantic material family)
+
+
+MATERIALS = (
+    Material("rigid_plastic", 0.30, 0.004, 0.0005, (0.85, 0.85, 0.80, 1.0), 15.0),
+    Material("metal", 0.20, 0.003, 0.0002, (0.60, 0.62, 0.66, 1.0), 25.0),
+    Material("soft_rubber", 0.80, 0.010, 0.0020, (0.20, 0.20, 0.22, 1.0), 8.0),
+)
+MATERIAL_NAMES = tuple(m.name for m in MATERIALS)
+
+HOME_TIP_HEIGHT_M = 0.03  # the carrier's origin (connector tip) at zero joint position, above the port tops
+
+PORT_COLOURS = ((0.85, 0.20, 0.15, 1.0), (0.15, 0.45, 0.85, 1.0), (0.20, 0.70, 0.25, 1.0),
+                (0.95, 0.75, 0.10, 1.0), (0.55, 0.25, 0.70, 1.0), (0.95, 0.50, 0.10, 1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """What the compiled model contains. Hashable: it is a static argument of the jitted env functions."""
+
+    num_ports: int = 1
+    chamfered: bool = True
+    peg_half_width_m: float = 0.004  # an 8 mm square connector
+    peg_length_m: float = 0.020  # tip to wrist flange
+    connector_mass_kg: float = 0.05
+    block_half_width_m: float = 0.012  # outer half width of one port's block
+    floor_thickness_m: float = 0.004
+    max_hole_depth_m: float = 0.012  # the per-instance depth must stay within this
+    port_spacing_m: float = 0.040  # default layout: ports on a line, this far apart
+    timestep_s: float = 0.001  # physics step; 4 substeps per 250 Hz control sample
+    servo_stiffness: tuple = (1.0e5, 1.0e5, 1.0e5, 300.0, 300.0, 300.0)  # N/m, N m/rad
+    carrier_mass_kg: float = 0.5
+    carrier_armature: tuple = (1.0, 1.0, 1.0, 0.002, 0.002, 0.002)  # reflected inertia of the arm
+    solver_iterations: int = 4
+    line_search_iterations: int = 6
+    max_contact_points: int = -1  # MJX: keep only the deepest N contacts (-1: all)
+
+    def __post_init__(self):
+        def fail(field, limit, value):
+            raise ValueError(f"SceneConfig.{field} must be {limit}, got {value!r}")
+
+        if not (isinstance(self.num_ports, int) and 1 <= self.num_ports <= len(PORT_COLOURS)):
+            fail("num_ports", f"an integer in [1, {len(PORT_COLOURS)}]", self.num_ports)
+        for name in ("peg_half_width_m", "peg_length_m", "connector_mass_kg", "block_half_width_m",
+                     "floor_thickness_m", "max_hole_depth_m", "port_spacing_m", "timestep_s", "carrier_mass_kg"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                fail(name, "a finite number > 0", value)
+        if self.block_half_width_m <= 1.5 * self.peg_half_width_m:
+            fail("block_half_width_m", f"> 1.5 x peg_half_width_m = {1.5 * self.peg_half_width_m}",
+                 self.block_half_width_m)
+        if self.port_spacing_m < 2 * self.block_half_width_m:
+            fail("port_spacing_m", f">= 2 x block_half_width_m = {2 * self.block_half_width_m}", self.port_spacing_m)
+        for name in ("servo_stiffness", "carrier_armature"):
+            value = getattr(self, name)
+            if len(value) != 6 or not all(math.isfinite(v) and v > 0 for v in value):
+                fail(name, "6 finite numbers > 0", value)
+        for name in ("solver_iterations", "line_search_iterations"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                fail(name, "an integer >= 1", getattr(self, name))
+        if not (isinstance(self.max_contact_points, int) and (self.max_contact_points == -1
+                                                              or self.max_contact_points >= 1)):
+            fail("max_contact_points", "-1 or an integer >= 1", self.max_contact_points)
+
+    @property
+    def geoms_per_port(self) -> int:
+        return 13 if self.chamfered else 5
+
+    def default_port_positions(self) -> np.ndarray:
+        """(num_ports, 3): ports on a line along x, centred on the origin, top faces at z = 0."""
+        offsets = (np.arange(self.num_ports) - (self.num_ports - 1) / 2) * self.port_spacing_m
+        return np.stack([offsets, np.zeros(self.num_ports), np.zeros(self.num_ports)], axis=1)
+
+
+class PortBoxes(NamedTuple):
+    """The collision boxes of one port in its own frame (hole centre on the top face at the origin)."""
+
+    pos: object  # (G, 3)
+    size: object  # (G, 3) half sizes
+    quat: object  # (G, 4) w, x, y, z
+
+
+def _quat_about(axis: int, angle, xp):
+    half = angle / 2
+    w, s = xp.cos(half), xp.sin(half)
+    zero = xp.zeros_like(s)
+    parts = [zero, zero, zero]
+    parts[axis] = s
+    return xp.stack([w, *parts])
+
+
+def port_geometry(hole_half_x, hole_half_y, depth, chamfer, *, block_half: float, floor_thickness: float,
+                  chamfered: bool, xp=np) -> PortBoxes:
+    """The boxes of one port; `xp` is numpy (MJCF) or jax.numpy (per-instance, traced and batched).
+
+    Order: +x, -x, +y, -y lower walls, floor; with `chamfered` then +x, -x, +y, -y upper walls and
+    +x, -x, +y, -y bevels. Without a chamfer the walls run the full depth and `chamfer` is ignored.
+    """
+    hx, hy, depth = xp.asarray(hole_half_x), xp.asarray(hole_half_y), xp.asarray(depth)
+    ch = xp.asarray(chamfer) if chamfered else xp.zeros_like(depth)
+    L = block_half
+    one = xp.ones_like(depth)
+    identity = xp.stack([one, 0 * one, 0 * one, 0 * one])
+
+    def box(center, half, quat=identity):
+        return xp.stack([xp.asarray(c) * one for c in center]), xp.stack([xp.asarray(h) * one for h in half]), quat
+
+    wall_top = -ch  # lower walls end where the bevel starts
+    wall_height = depth - ch
+    boxes = [
+        box(((hx + L) / 2, 0, wall_top - wall_height / 2), ((L - hx) / 2, L, wall_height / 2)),
+        box((-(hx + L) / 2, 0, wall_top - wall_height / 2), ((L - hx) / 2, L, wall_height / 2)),
+        box((0, (hy + L) / 2, wall_top - wall_height / 2), (hx, (L - hy) / 2, wall_height / 2)),
+        box((0, -(hy + L) / 2, wall_top - wall_height / 2), (hx, (L - hy) / 2, wall_height / 2)),
+        box((0, 0, -depth - floor_thickness / 2), (L, L, floor_thickness / 2)),
+    ]
+    if chamfered:
+        ux, uy = hx + ch, hy + ch  # upper walls are set back by the chamfer
+        boxes += [
+            box(((ux + L) / 2, 0, -ch / 2), ((L - ux) / 2, L, ch / 2)),
+            box((-(ux + L) / 2, 0, -ch / 2), ((L - ux) / 2, L, ch / 2)),
+            box((0, (uy + L) / 2, -ch / 2), (ux, (L - uy) / 2, ch / 2)),
+            box((0, -(uy + L) / 2, -ch / 2), (ux, (L - uy) / 2, ch / 2)),
+        ]
+        # A bevel box's +z face lies on the 45-degree plane from (h + ch, 0) to (h, -ch); its thickness
+        # ch / sqrt(2) fills the corner triangle under that plane and never reaches above z = 0.
+        root2 = math.sqrt(2.0)
+        half_thick = ch / (2 * root2)
+        along = ch / root2  # half the bevel's length across the rim
+        inward = half_thick / root2  # centre offset from the bevel plane, per axis
+        quarter = math.pi / 4
+        boxes += [
+            box((hx + ch / 2 + inward, 0, -ch / 2 - inward), (along, hy + ch, half_thick),
+                _quat_about(1, -quarter * one, xp)),
+            box((-(hx + ch / 2 + inward), 0, -ch / 2 - inward), (along, hy + ch, half_thick),
+                _quat_about(1, quarter * one, xp)),
+            box((0, hy + ch / 2 + inward, -ch / 2 - inward), (hx + ch, along, half_thick),
+                _quat_about(0, quarter * one, xp)),
+            box((0, -(hy + ch / 2 + inward), -ch / 2 - inward), (hx + ch, along, half_thick),
+                _quat_about(0, -quarter * one, xp)),
+        ]
+    pos, size, quat = zip(*boxes)
+    return PortBoxes(xp.stack(pos), xp.stack(size), xp.stack(quat))
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
+
+
+def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m: float = 0.008,
+               chamfer_m: float = 0.0005, material: Material = MATERIALS[0]) -> str:
+    """The scene as MJCF text, with one default geometry that every instance may override."""
+    if not 0 < hole_depth_m <= config.max_hole_depth_m:
+        raise ValueError(f"hole_depth_m must be in (0, max_hole_depth_m = {config.max_hole_depth_m}], got {hole_depth_m}")
+    a = config.peg_half_width_m
+    half = a + clearance_m / 2
+    kp = config.servo_stiffness
+    # A critically damped servo for the carrier's mass (translation) and armature (rotation).
+    inertia = [config.carrier_mass_kg + config.connector_mass_kg + arm for arm in config.carrier_armature[:3]]
+    inertia += list(config.carrier_armature[3:])
+    kv = [2 * math.sqrt(k * m) for k, m in zip(kp, inertia)]
+    solref = f"{material.solref_timeconst_s:.6g} 1"
+    solimp = f"0.95 0.99 {material.solimp_width_m:.6g}"
+    friction = f"{material.friction:.6g} 0.005 0.0001"
+    L = config.block_half_width_m
+    lines = [
+        '<mujoco model="paco_connector_insertion">',
+        f'  <option timestep="{config.timestep_s}" integrator="implicitfast" cone="pyramidal" solver="Newton"'
+        f' iterations="{config.solver_iterations}" ls_iterations="{config.line_search_iterations}"/>',
+        '  <size memory="4M"/>',
+    ]
+    if config.max_contact_points > 0:
+        lines += ['  <custom>', f'    <numeric name="max_contact_points" data="{config.max_contact_points}"/>',
+                  '  </custom>']
+    lines += [
+        '  <visual><global offwidth="640" offheight="480"/></visual>',
+        '  <asset>',
+        '    <texture name="grid" type="2d" builtin="checker" rgb1=".35 .38 .42" rgb2=".30 .33 .37" width="64" height="64"/>',
+        '    <material name="table" texture="grid" texrepeat="8 8"/>',
+        '    <material name="connector" rgba=".15 .15 .15 1"/>',
+        '  </asset>',
+        '  <default>',
+        f'    <geom type="box" friction="{friction}" solref="{solref}" solimp="{solimp}" condim="3"/>',
+        '  </default>',
+        '  <worldbody>',
+        '    <light pos="0 -0.2 0.4" dir="0 0.4 -1" directional="false"/>',
+        '    <camera name="overview" pos="0.12 -0.16 0.12" xyaxes="0.8 0.6 0 -0.3 0.4 0.866"/>',
+        f'    <geom name="table" type="plane" size="0.3 0.3 0.01" pos="0 0 {-config.max_hole_depth_m - config.floor_thickness_m:.6g}"'
+        ' material="table" contype="0" conaffinity="0"/>',
+        f'    <body name="carrier" pos="0 0 {HOME_TIP_HEIGHT_M}" gravcomp="1">',
+        f'      <inertial pos="0 0 {config.peg_length_m}" mass="{config.carrier_mass_kg}" diaginertia="1e-3 1e-3 1e-3"/>',
+    ]
+    for axis, name in enumerate("xyz"):
+        vec = ["0", "0", "0"]
+        vec[axis] = "1"
+        lines.append(f'      <joint name="slide_{name}" type="slide" axis="{" ".join(vec)}"'
+                     f' armature="{config.carrier_armature[axis]}" damping="0"/>')
+    for axis, name in enumerate("xyz"):
+        vec = ["0", "0", "0"]
+        vec[axis] = "1"
+        lines.append(f'      <joint name="hinge_{name}" type="hinge" axis="{" ".join(vec)}"'
+                     f' armature="{config.carrier_armature[3 + axis]}" damping="0"/>')
+    lines += [
+        '      <body name="connector">',
+        f'        <geom name="peg" size="{a} {a} {config.peg_length_m / 2}" pos="0 0 {config.peg_length_m / 2}"'
+        f' mass="{config.connector_mass_kg}" material="connector" contype="1" conaffinity="0"/>',
+        f'        <site name="wrist" pos="0 0 {config.peg_length_m}" size="0.002"/>',
+        '        <site name="tip" pos="0 0 0" size="0.001"/>',
+        '      </body>',
+        '    </body>',
+    ]
+    positions = config.default_port_positions()
+    boxes = port_geometry(half, half, hole_depth_m, chamfer_m, block_half=L,
+                          floor_thickness=config.floor_thickness_m, chamfered=config.chamfered)
+    for p in range(config.num_ports):
+        rgba = _fmt(PORT_COLOURS[p])
+        lines.append(f'    <body name="port{p}" mocap="true" pos="{_fmt(positions[p])}">')
+        for g in range(config.geoms_per_port):
+            lines.append(f'      <geom name="port{p}_g{g}" pos="{_fmt(boxes.pos[g])}" size="{_fmt(boxes.size[g])}"'
+                         f' quat="{_fmt(boxes.quat[g])}" rgba="{rgba}" contype="0" conaffinity="1"/>')
+        lines.append(f'      <site name="port{p}_mouth" pos="0 0 0" size="0.001"/>')
+        lines.append('    </body>')
+    lines += ['  </worldbody>', '  <actuator>']
+    for i, name in enumerate(["slide_x", "slide_y", "slide_z", "hinge_x", "hinge_y", "hinge_z"]):
+        lines.append(f'    <position name="servo_{name}" joint="{name}" kp="{kp[i]:.6g}" kv="{kv[i]:.6g}"/>')
+    lines += [
+        '  </actuator>',
+        '  <sensor>',
+        '    <force name="wrist_force" site="wrist"/>',
+        '    <torque name="wrist_torque" site="wrist"/>',
+        '  </sensor>',
+        '</mujoco>',
+    ]
+    return "\n".join(lines)
+
+
+def compile_scene(config: SceneConfig, **defaults):
+    """Compile `build_mjcf(config, **defaults)` with C MuJoCo; the MJX model is `mjx.put_model` of this."""
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(build_mjcf(config, **defaults))
+

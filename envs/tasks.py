@@ -1,0 +1,137 @@
+"""Per-instance task parameters and the initial-state distribution (easy, medium, hard).
+
+Owns `TaskParams` (one insertion instance: port geometry and layout, material, target, the start pose, the
+error of the believed port position, the sensor bias, a scheduled fixture displacement), `DIFFICULTIES`
+and `sample_task`, a pure function of a key that `vmap` turns into a batch. `nominal_task` builds one
+instance by hand for tests and examples. Every field is an array, so a batch is a `TaskParams` with a
+leading axis and slices with `jax.tree.map`.
+
+Difficulty levels follow App. Simulation Visual Validation in spirit: the start pose's lateral, angular
+and height perturbations and the error of the believed port position grow from easy to hard; the numbers
+are ours, chosen against an 8 mm connector with a 0.5 mm lead-in chamfer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.scene import MATERIALS, PORT_COLOURS, SceneConfig
+
+INSERTION_DEPTH_M = 0.0045  # the paper's connector protocol: 4.5 mm
+
+
+class TaskParams(NamedTuple):
+    """One instance. P = `SceneConfig.num_ports`; lengths in m, angles in rad, times in s."""
+
+    hole_half: jax.Array  # (P, 2) half widths of each hole (peg half width + clearance / 2, or a shape)
+    hole_depth: jax.Array  # (P,)
+    chamfer: jax.Array  # (P,) lead-in chamfer size (ignored by an unchamfered scene)
+    port_pos: jax.Array  # (P, 3) mouth centre of each port at the start
+    port_rgba: jax.Array  # (P, 4)
+    material: jax.Array  # int32 index into `envs.scene.MATERIALS`
+    target_port: jax.Array  # int32: the port the instruction names
+    context_id: jax.Array  # int32: the task context proposals must match
+    insertion_depth: jax.Array  # depth that counts as inserted
+    start_offset: jax.Array  # (6,) start tip pose relative to the hover point above the believed target
+    belief_error: jax.Array  # (P, 3) believed port position minus true position (what the reference aims at)
+    sensor_bias: jax.Array  # (6,) constant F/T bias, removed by calibration only if the caller does
+    shift_time_s: jax.Array  # when the fixture starts to move (inf: never)
+    shift: jax.Array  # (3,) fixture displacement, applied over `SHIFT_DURATION_S`
+
+
+SHIFT_DURATION_S = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class Difficulty:
+    """Half-widths of uniform perturbations (m, rad)."""
+
+    name: str
+    lateral_m: float  # start xy offset
+    height_m: float  # start height offset
+    angle_rad: float  # start tilt about x and y, and yaw
+    belief_m: float  # error of the believed port position (perception), xy
+
+
+DIFFICULTIES = {
+    "easy": Difficulty("easy", 0.0005, 0.001, 0.005, 0.0002),
+    "medium": Difficulty("medium", 0.0015, 0.002, 0.015, 0.0004),
+    "hard": Difficulty("hard", 0.0030, 0.003, 0.030, 0.0007),
+}
+
+
+def nominal_task(scene: SceneConfig, *, clearance_m: float = 0.0004, chamfer_m: float = 0.0005,
+                 hole_depth_m: float = 0.008, material: int = 0, target_port: int = 0, context_id: int = 0,
+                 belief_error_m=(0.0, 0.0, 0.0), start_offset=(0.0,) * 6, sensor_bias=(0.0,) * 6,
+                 shift_time_s: float = float("inf"), shift=(0.0, 0.0, 0.0), port_pos=None,
+                 dtype=jnp.float32) -> TaskParams:
+    """One instance with every port alike; arguments are validated here, at the boundary."""
+    P = scene.num_ports
+    if not 0 <= target_port < P:
+        raise ValueError(f"target_port must be in [0, num_ports = {P}), got {target_port}")
+    if not 0 <= material < len(MATERIALS):
+        raise ValueError(f"material must be in [0, {len(MATERIALS)}), got {material}")
+    if not 0 < clearance_m < 2 * (scene.block_half_width_m - scene.peg_half_width_m) - 2 * chamfer_m:
+        raise ValueError(f"clearance_m must be > 0 and leave the block walls standing, got {clearance_m}")
+    if not 0 < hole_depth_m <= scene.max_hole_depth_m:
+        raise ValueError(f"hole_depth_m must be in (0, {scene.max_hole_depth_m}], got {hole_depth_m}")
+    if scene.chamfered and not 0 < chamfer_m < hole_depth_m:
+        raise ValueError(f"chamfer_m must be in (0, hole_depth_m = {hole_depth_m}) for a chamfered scene, got {chamfer_m}")
+    half = scene.peg_half_width_m + clearance_m / 2
+    positions = scene.default_port_positions() if port_pos is None else np.asarray(port_pos, float)
+    if positions.shape != (P, 3):
+        raise ValueError(f"port_pos must have shape ({P}, 3), got {positions.shape}")
+    belief = np.zeros((P, 3))
+    belief[target_port] = belief_error_m
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return TaskParams(
+        hole_half=f(np.full((P, 2), half)), hole_depth=f(np.full(P, hole_depth_m)), chamfer=f(np.full(P, chamfer_m)),
+        port_pos=f(positions), port_rgba=f(np.asarray(PORT_COLOURS[:P])), material=jnp.int32(material),
+        target_port=jnp.int32(target_port), context_id=jnp.int32(context_id), insertion_depth=f(INSERTION_DEPTH_M),
+        start_offset=f(start_offset), belief_error=f(belief), sensor_bias=f(sensor_bias),
+        shift_time_s=f(shift_time_s), shift=f(shift))
+
+
+def sample_task(key, scene: SceneConfig, difficulty: str = "easy", *, clearance_m=(0.0003, 0.0006),
+                chamfer_m=(0.0004, 0.0008), bias_n: float = 0.2, shuffle_layout: bool = True,
+                dtype=jnp.float32) -> TaskParams:
+    """One random instance (vmap over keys for a batch). Clearance and chamfer are uniform in their ranges;
+    with several ports the target and the colours are shuffled so geometry alone cannot tell the target."""
+    if difficulty not in DIFFICULTIES:
+        raise ValueError(f"difficulty must be one of {sorted(DIFFICULTIES)}, got {difficulty!r}")
+    level = DIFFICULTIES[difficulty]
+    P = scene.num_ports
+    keys = jax.random.split(key, 9)
+    u = lambda k, shape, lo, hi: jax.random.uniform(k, shape, dtype, lo, hi)  # noqa: E731
+    clearance = u(keys[0], (P,), *clearance_m)
+    half = scene.peg_half_width_m + clearance / 2
+    start = jnp.concatenate([
+        u(keys[1], (2,), -level.lateral_m, level.lateral_m),
+        u(keys[2], (1,), -level.height_m, level.height_m),
+        u(keys[3], (3,), -level.angle_rad, level.angle_rad),
+    ])
+    belief = jnp.concatenate([u(keys[4], (P, 2), -level.belief_m, level.belief_m), jnp.zeros((P, 1), dtype)], axis=1)
+    colours = jnp.asarray(np.asarray(PORT_COLOURS[:P]), dtype)
+    target = jnp.int32(0)
+    if shuffle_layout and P > 1:
+        colours = colours[jax.random.permutation(keys[5], P)]
+        target = jax.random.randint(keys[6], (), 0, P).astype(jnp.int32)
+    return TaskParams(
+        hole_half=jnp.stack([half, half], axis=1), hole_depth=jnp.full((P,), 0.008, dtype),
+        chamfer=u(keys[7], (P,), *chamfer_m), port_pos=jnp.asarray(scene.default_port_positions(), dtype),
+        port_rgba=colours, material=jnp.int32(0), target_port=target, context_id=jnp.int32(0),
+        insertion_depth=jnp.asarray(INSERTION_DEPTH_M, dtype), start_offset=start, belief_error=belief,
+        sensor_bias=u(keys[8], (6,), -bias_n, bias_n) * jnp.asarray([1, 1, 1, 0.01, 0.01, 0.01], dtype),
+        shift_time_s=jnp.asarray(jnp.inf, dtype), shift=jnp.zeros(3, dtype))
+
+
+def sample_tasks(key, count: int, scene: SceneConfig, difficulty: str = "easy", **options) -> TaskParams:
+    """A batch of `count` instances from `count` independent keys."""
+    if not (isinstance(count, int) and count >= 1):
+        raise ValueError(f"count must be an integer >= 1, got {count!r}")
+    return jax.vmap(lambda k: sample_task(k, scene, difficulty, **options))(jax.random.split(key, count))
