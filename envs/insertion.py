@@ -415,7 +415,7 @@ class InsertionEnv:
         reached = depth >= params.insertion_depth
         wrong = other_depth >= cfg.wrong_port_depth_m
         terminated = shield.terminated
-        timeout = new_time >= cfg.max_time_s - 1e-9
+        timeout = m.steps + 1 >= cfg.max_steps
         violations = m.violations + violation.astype(jnp.int32)
         done = reached | wrong | terminated | timeout
         accepted_any = m.accepted_any | trace.accepted
@@ -452,12 +452,16 @@ class InsertionEnv:
                        time_to_insert_s=m.insert_time_s, steps=m.steps)
 
     def rollout(self, params: TaskParams, key, source: ProposalSource, *, num_steps: int | None = None,
-                record: bool = True):
-        """One trial, scanned: `(final state, per-sample SampleRecord or None, Outcome)`. vmap for a batch."""
+                record: bool = True, source_state=None):
+        """One trial, scanned: `(final state, per-sample SampleRecord or None, Outcome)`. vmap for a batch.
+
+        `source_state` defaults to `source.init(params)`; passing it lets one compiled rollout run
+        per-instance source settings (a batch of schedules or bindings).
+        """
         num_steps = self.config.max_steps if num_steps is None else num_steps
         reset_key, source_key = jax.random.split(key)
         state = self.reset(params, reset_key)
-        source_state = source.init(params)
+        source_state = source.init(params) if source_state is None else source_state
 
         def body(carry, sample_key):
             state, source_state = carry

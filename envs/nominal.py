@@ -10,9 +10,13 @@ separate sources with this same interface.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 
 from envs.insertion import Observation, ProposalSource, Stage
+from paco_jax.shield import missing_proposal
 from paco_jax.types import Proposal, Schedule
 
 COMPLIANT = Schedule(mass=(1.0, 1.0, 1.0, 0.1, 0.1, 0.1), damping=(120.0, 120.0, 150.0, 5.0, 5.0, 5.0),
@@ -40,19 +44,38 @@ def next_stage(obs: Observation):
     return jnp.where(advance, obs.stage + 1, obs.stage).astype(jnp.int32)
 
 
-def nominal_source(theta: Schedule = COMPLIANT, *, name: str = "nominal", target=None) -> ProposalSource:
-    """Scripted stages with the fixed schedule `theta`; `target` overrides the instruction's port (tests)."""
+class ScriptedSettings(NamedTuple):
+    """The nominal source's per-instance settings (its source state; constant over a trial)."""
 
-    def propose(obs: Observation, key, source_state):
-        binding = obs.instruction_target if target is None else jnp.int32(target)
-        return proposal_from(obs, theta, next_stage(obs), binding, NOMINAL_SOURCE_ID), source_state
+    theta: Schedule  # the fixed schedule it proposes
+    target: jax.Array  # int32 port to bind; -1 binds the instruction's target
+    deliver: jax.Array  # bool: False models a dead service (every sample is a missing proposal)
 
-    return ProposalSource(name=name, init=lambda params: (), propose=propose)
+
+def scripted_settings(theta: Schedule = COMPLIANT, target: int = -1, deliver: bool = True, *,
+                      dtype=jnp.float32) -> ScriptedSettings:
+    return ScriptedSettings(Schedule(*(jnp.asarray(v, dtype) for v in theta)), jnp.int32(target),
+                            jnp.asarray(deliver))
+
+
+def nominal_source(theta: Schedule = COMPLIANT, *, name: str = "nominal", target: int = -1) -> ProposalSource:
+    """Scripted stages with the fixed schedule `theta`; `target` >= 0 binds that port instead of the
+    instruction's (a wrong-object proposal). Both live in the source state, so a batch can mix them."""
+
+    def init(params):
+        return scripted_settings(theta, target, dtype=params.port_pos.dtype)
+
+    def propose(obs: Observation, key, settings: ScriptedSettings):
+        binding = jnp.where(settings.target >= 0, settings.target, obs.instruction_target)
+        proposal = proposal_from(obs, settings.theta, next_stage(obs), binding, NOMINAL_SOURCE_ID)
+        missing = missing_proposal(obs.time_s.dtype)
+        return jax.tree.map(lambda p, m: jnp.where(settings.deliver, p, m), proposal, missing), settings
+
+    return ProposalSource(name=name, init=init, propose=propose)
 
 
 def missing_source() -> ProposalSource:
     """Never delivers a proposal (a dead VLA service)."""
-    from paco_jax.shield import missing_proposal
 
     def propose(obs: Observation, key, source_state):
         return missing_proposal(obs.time_s.dtype), source_state

@@ -1,0 +1,49 @@
+"""The batch shards over devices and the per-trial outcomes do not depend on how many there are.
+
+Runs in a fresh interpreter with 8 fake CPU devices (`--xla_force_host_platform_device_count=8`, which
+must be set before JAX starts): the same 12 instances (padded to 16 on 8 devices) rolled out on a mesh of
+8 devices and on a mesh of 1 give identical outcomes, and the sharded inputs really are spread.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+PROBE = r"""
+import json, jax, numpy as np
+from envs.insertion import EnvConfig, InsertionEnv
+from envs.nominal import nominal_source
+from envs.sharding import batch_mesh, make_batch_rollout, shard_batch, pad_batch
+from envs.tasks import sample_tasks
+env = InsertionEnv(EnvConfig())
+params = sample_tasks(jax.random.key(5), 12, env.config.scene, "medium")
+keys = jax.random.split(jax.random.key(6), 12)
+mesh8, mesh1 = batch_mesh(), batch_mesh(jax.devices()[:1])
+padded, size = pad_batch(params, 8)
+placed = shard_batch(padded, mesh8)
+spread = len({s.device for s in placed.start_offset.addressable_shards})
+out8, _ = make_batch_rollout(env, nominal_source(), mesh=mesh8, num_steps=120)(params, keys)
+out1, _ = make_batch_rollout(env, nominal_source(), mesh=mesh1, num_steps=120)(params, keys)
+same = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(out8), jax.tree.leaves(out1)))
+print(json.dumps({"devices": len(jax.devices()), "spread": spread, "size": int(size), "same": bool(same),
+                  "rows": int(np.asarray(out8.steps).shape[0]), "steps": np.asarray(out8.steps).tolist()}))
+"""
+
+
+def test_outcomes_are_identical_on_eight_devices_and_on_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, env=env, capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["devices"] == 8
+    assert report["spread"] == 8  # the padded batch of 16 sits on all 8 devices
+    assert report["rows"] == 12  # padding is dropped from the results
+    assert all(steps == 120 or steps < 120 for steps in report["steps"]) and max(report["steps"]) > 0
+    assert report["same"]
