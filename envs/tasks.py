@@ -8,7 +8,8 @@ leading axis and slices with `jax.tree.map`.
 
 Difficulty levels follow App. Simulation Visual Validation in spirit: the start pose's lateral, angular
 and height perturbations and the error of the believed port position grow from easy to hard; the numbers
-are ours, chosen against an 8 mm connector with a 0.5 mm lead-in chamfer.
+are ours, chosen against an 8 mm connector with a 0.4-0.8 mm lead-in chamfer and 0.3-0.6 mm clearance,
+whose capture range (chamfer + half the clearance) is 0.55-1.1 mm: hard belief errors reach past it.
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ class Difficulty:
 
 DIFFICULTIES = {
     "easy": Difficulty("easy", 0.0005, 0.001, 0.005, 0.0002),
-    "medium": Difficulty("medium", 0.0015, 0.002, 0.015, 0.0004),
-    "hard": Difficulty("hard", 0.0030, 0.003, 0.030, 0.0007),
+    "medium": Difficulty("medium", 0.0015, 0.002, 0.015, 0.0006),
+    "hard": Difficulty("hard", 0.0030, 0.003, 0.030, 0.0012),
 }
 
 

@@ -2,8 +2,10 @@
 
     paco run contract            Table 1 (top), the sampled runtime contract and its ablations
     paco run table1              Table 1 as far as it exists (the top; the bottom needs the insertion env)
+    paco run insertion           the MJX insertion environment's nominal-source table (easy/medium/hard)
     paco run all                 every table that exists so far
     paco list                    the table names
+    paco robot ...               the real-robot runtime and its twin (hardware/robot_cli.py)
 
 Options are checked before any work starts (sizes, seed, dtype, device, output folder), and a bad one is
 reported with the option's name and its limit. JAX is imported only after `--device` is applied.
@@ -20,7 +22,8 @@ from pathlib import Path
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
 TABLES = {
     "contract": "Table 1 (top): sampled runtime contract, No Proj. vs PaCo + Proj., ablations, at scale",
-    "table1": "Table 1: the top half (contract); the bottom half arrives with the insertion environment",
+    "table1": "Table 1: the top half (contract); the bottom half arrives with the controller baselines",
+    "insertion": "the insertion environment under the shield: nominal source on easy/medium/hard instances",
     "all": "every table that exists so far",
 }
 
@@ -54,12 +57,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="scanned sequences carrying the tank (default 256; 0 skips them)")
     run.add_argument("--steps", type=_positive_int("--steps", 1, 10**7), default=1000,
                      help="samples per sequence (default 1000)")
+    run.add_argument("--trials", type=_positive_int("--trials", 1, 10**7), default=64,
+                     help="insertion trials per difficulty (default 64; thousands on a GPU)")
     run.add_argument("--seed", type=_positive_int("--seed", 0, 2**32 - 1), default=2026)
     run.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     run.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto",
                      help="auto: the accelerator if JAX sees one, else the CPU")
     run.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     commands.add_parser("list", help="list the tables")
+    commands.add_parser("robot", help="real-robot runtime: paco robot calibrate|run|report (see paco robot -h)")
     return parser
 
 
@@ -73,6 +79,11 @@ def _check_writable(folder: Path):
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["robot"]:  # delegated whole: the robot side imports no JAX
+        from hardware import robot_cli
+
+        return robot_cli.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "list":
@@ -95,11 +106,16 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     from experiments import contract
 
-    settings = contract.ContractSettings(n=args.n, scale_n=args.scale_n, sequences=args.sequences,
-                                         steps=args.steps, seed=args.seed, dtype=args.dtype)
-    contract.run(settings, args.out)
+    if args.table in ("contract", "table1", "all"):
+        settings = contract.ContractSettings(n=args.n, scale_n=args.scale_n, sequences=args.sequences,
+                                             steps=args.steps, seed=args.seed, dtype=args.dtype)
+        contract.run(settings, args.out)
+    if args.table in ("insertion", "all"):
+        from experiments import insertion
+
+        insertion.run(insertion.InsertionSettings(trials=args.trials, seed=args.seed), args.out)
     if args.table in ("table1", "all"):
-        print("Table 1 (bottom), the controller comparison, needs the MJX insertion environment: not built yet.")
+        print("Table 1 (bottom), the controller comparison, needs the classical baselines: not built yet.")
     return 0
 
 
