@@ -37,9 +37,10 @@ def default_batch():
         nominal_task(scene, clearance_m=0.003, belief_error_m=(0.001, 0.0, 0.0)),  # sloppy port: off-axis at depth
         nominal_task(scene),  # dead service
         nominal_task(scene),  # binds the other port
+        nominal_task(scene, shift_time_s=0.1, shift=(0.003, 0.0, 0.0)),  # the fixture moves away mid-approach
     ]
     settings = [scripted_settings()] * EASY + [scripted_settings(), scripted_settings(deliver=False),
-                                               scripted_settings(target=1)]
+                                               scripted_settings(target=1), scripted_settings()]
     run = jax.jit(jax.vmap(lambda p, k, s: env.rollout(p, k, nominal_source(), source_state=s)))
     _, records, outcome = run(_stack(cases), jax.random.split(jax.random.key(7), len(cases)), _stack(settings))
     return env, jax.device_get(records), jax.device_get(outcome)
@@ -73,6 +74,16 @@ def test_wrong_binding_inserts_into_the_other_port_and_fails_as_wrong_port(defau
     i = EASY + 2
     assert outcome.failure[i] == Failure.WRONG_PORT
     assert (records.shield.binding[i][records.shield.accepted[i]] == 1).all()
+
+
+def test_fixture_moved_mid_trial_is_missed_by_a_source_that_cannot_see_it(default_batch):
+    env, records, outcome = default_batch
+    i = EASY + 3
+    # The reference still aims at the believed (old) position: the tip lands on the block 3 mm off axis.
+    assert not outcome.success[i]
+    assert outcome.failure[i] == Failure.TIMEOUT
+    assert outcome.lateral_error[i] == pytest.approx(0.003, abs=3e-4)
+    assert outcome.depth[i] < 0.001
 
 
 def test_no_applied_passivity_violation_in_any_default_trial(default_batch):
