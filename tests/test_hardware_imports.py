@@ -1,4 +1,4 @@
-"""The robot side imports no JAX: `hardware.shield_np` and `hardware.admittance_np` in a fresh interpreter."""
+"""The robot side imports no JAX: every `hardware` module (and the twin's C MuJoCo path) in a fresh interpreter."""
 
 from __future__ import annotations
 
@@ -14,10 +14,12 @@ import hardware.shield_np, hardware.admittance_np
 import hardware.kwr75b, hardware.ft_emulator, hardware.calibration
 import hardware.aubo, hardware.aubo_emulator
 import hardware.recorder, hardware.report
+import hardware.twin, hardware.sources, hardware.loop, hardware.robot_cli
 from paco_jax.config import ShieldConfig
 config = ShieldConfig()
 state = hardware.shield_np.shield_init(config)
 proposal = hardware.shield_np.missing_proposal()
+hardware.twin.Twin().step(4)  # the twin's C MuJoCo path imports no JAX either
 print(sorted(name for name in sys.modules if name == "jax" or name.startswith(("jax.", "jaxlib"))))
 """
 

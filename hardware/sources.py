@@ -1,0 +1,415 @@
+"""Proposal sources for the robot loop: the VLA clients, the three Table 4 methods as services, a registry.
+
+Owns what a service sees (`SourceObservation`), how a reply becomes a `paco_jax.types.Proposal`
+(`proposal_from_reply`: whatever arrives is delivered as it is, stamped; a reply that is not a proposal at
+all becomes one with a NaN schedule, so the gate rejects it as non-finite), the two clients (`AsyncClient`:
+a background thread, the robot's; `LockstepClient`: the same contract on the loop's simulated clock, for
+fast twin runs), the services of the three methods of Table 4 (`paco_service`, `nonsemantic_service`,
+`energy_tank_service`), the energy-tank baseline's own controller (`EnergyTankState`,
+`energy_tank_step`) and `METHODS`, the registry by name. numpy only, no JAX.
+
+A service is any callable `service(observation) -> dict` with keys `binding`, `stage`, `recovery_cue`,
+`mass`, `damping`, `stiffness` (6 numbers each), and optionally `context_id`, `binding_valid`. It may be
+slow, raise, hang, or return garbage: the client never blocks the loop (one call in flight, the newest
+observation wins, `take` only swaps a reference under a lock), and the gate judges the result with the
+service timeout (0.20 s, issue to receipt) and the stale limit (0.30 s) of `paco_jax.config.ShieldConfig`.
+
+The three methods (all go through the same client, so their proposals are stamped and recorded alike):
+
+* ``paco``: stage-scheduled compliance bound to the instructed port. APPROACH tracks (moderately stiff),
+  ALIGN is compliant (envs.nominal's COMPLIANT), INSERT is softer still laterally and in tilt so the chamfer
+  steers the connector; the lateral stiffness is scaled down for a part whose admissible force (its
+  material) is low, and a recovery cue is raised when the lateral contact force nears that limit.
+* ``nonsemantic``: the same shield with one task-agnostic schedule for every stage and no language: the
+  binding is the believed port nearest the TCP (geometry only), never the instruction.
+* ``energy-tank``: a classical variable-impedance controller: stiffness falls with the measured contact
+  force (stiff in free space, soft in contact), damping follows for a fixed damping ratio, and every
+  increase of stored energy is paid from an energy tank (`energy_tank_step`) that damping refills. In the
+  loop it bypasses the PaCo gate, projection, tank and governor actions (see `hardware.loop`): its schedule
+  is only clipped into the parameter box (the actuator limits any controller has), and the governor runs as a
+  monitor with the same thresholds, its hard-threshold stop and its stale/non-finite hold kept as the
+  workcell's safety rules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from typing import Callable, Mapping, NamedTuple, Optional, Sequence, Union
+
+import numpy as np
+
+from hardware.shield_np import missing_proposal
+from paco_jax.config import ShieldConfig
+from paco_jax.types import Proposal, Schedule
+
+APPROACH, ALIGN, INSERT, DONE = 0, 1, 2, 3
+POLICY_PERIOD_S = 0.02  # paper, Table "Default runtime parameters": policy proposals at 50 Hz
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceObservation:
+    """What a service sees at one sample (the loop builds it; `time_s` becomes the proposal's `issued_s`)."""
+
+    time_s: float
+    stage: int  # committed stage
+    binding: int  # committed binding, -1 none
+    goal_reached: bool  # the reference is at the committed stage's goal
+    instruction_target: int  # the port the instruction names
+    context_id: int
+    material: int  # index into envs.scene.MATERIALS, as the instruction names it
+    material_force_limit_n: float
+    believed_ports: np.ndarray  # (P, 3) task frame
+    tcp_position: np.ndarray  # (3,) task frame
+    wrench: np.ndarray  # (6,) contact wrench on the tool at the TCP, task axes (NaN where none)
+    governor_mode: int
+
+
+# --------------------------------------------------------------------------------------- replies -> proposals
+
+_REPLY_KEYS = ("binding", "stage", "recovery_cue", "mass", "damping", "stiffness")
+
+
+def _axes6(value) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != (6,):
+        raise ValueError(f"expected 6 numbers, got shape {array.shape}")
+    return array
+
+
+def _integer(value) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"expected an integer, got {value!r}")
+    if not -(2 ** 31) <= int(value) < 2 ** 31:
+        raise ValueError(f"integer {value} does not fit int32")
+    return int(value)
+
+
+def proposal_from_reply(reply, *, issued_s: float, received_s: float, source_id: int, context_id: int) -> Proposal:
+    """The reply as a `Proposal` stamped with `issued_s` / `received_s`. A reply that cannot be read as one
+    (not a mapping, a key missing, a wrong shape, a non-number) becomes a present proposal with a NaN schedule,
+    binding -1 and stage -1: the gate rejects it (NONFINITE, BINDING, CONTEXT) and the trace shows it arrived.
+    A readable one is passed on as it is, NaN, inf, negative or huge values included: judging it is the gate's job."""
+    f64, i32 = np.float64, np.int32
+    try:
+        if not isinstance(reply, Mapping):
+            raise ValueError(f"reply is a {type(reply).__name__}, not a mapping")
+        missing = [key for key in _REPLY_KEYS if key not in reply]
+        if missing:
+            raise ValueError(f"reply lacks {missing}")
+        theta = Schedule(_axes6(reply["mass"]), _axes6(reply["damping"]), _axes6(reply["stiffness"]))
+        binding, stage = _integer(reply["binding"]), _integer(reply["stage"])
+        reply_context = _integer(reply.get("context_id", context_id))
+        binding_valid = bool(reply.get("binding_valid", True))
+        recovery_cue = bool(reply["recovery_cue"])
+    except (ValueError, TypeError, OverflowError):
+        nan6 = np.full(6, np.nan)
+        return Proposal(present=np.True_, binding=i32(-1), stage=i32(-1), recovery_cue=np.False_,
+                        theta=Schedule(nan6, nan6.copy(), nan6.copy()), issued_s=f64(issued_s),
+                        received_s=f64(received_s), context_id=i32(context_id), binding_valid=np.False_,
+                        source_id=i32(source_id))
+    return Proposal(present=np.True_, binding=i32(binding), stage=i32(stage), recovery_cue=np.bool_(recovery_cue),
+                    theta=theta, issued_s=f64(issued_s), received_s=f64(received_s), context_id=i32(reply_context),
+                    binding_valid=np.bool_(binding_valid), source_id=i32(source_id))
+
+
+# ------------------------------------------------------------------------------------------------ clients
+
+class AsyncClient:
+    """The VLA client of the robot: a background thread calls `service` on the newest submitted
+    observation at most once per `period_s` (one call in flight), and stamps each reply with the
+    observation's time (issued) and the clock on return (received). `take(now)` hands the newest reply
+    not yet delivered (each at most once), else the missing proposal; it never waits.
+
+    A slow reply is still delivered (the gate rejects it as TIMING); an exception in the service is counted
+    (`errors`) and nothing is delivered; a hung service stalls only the thread (`stop` gives up on it after
+    `join_timeout_s`, it is a daemon)."""
+
+    def __init__(self, service: Callable, *, source_id: int, context_id: int, clock: Callable[[], float] = time.monotonic,
+                 period_s: float = POLICY_PERIOD_S, join_timeout_s: float = 0.5):
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"AsyncClient.period_s must be finite and > 0, got {period_s}")
+        self._service = service
+        self._source_id, self._context_id = int(source_id), int(context_id)
+        self._clock = clock
+        self._period_s = float(period_s)
+        self._join_timeout_s = join_timeout_s
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._observation: Optional[SourceObservation] = None
+        self._reply: Optional[Proposal] = None
+        self._counts = {"calls": 0, "replies": 0, "errors": 0, "superseded": 0, "delivered": 0}
+        self._thread: Optional[threading.Thread] = None
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("AsyncClient already started")
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name="vla-client", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=self._join_timeout_s)
+            self._thread = None
+
+    def submit(self, observation: SourceObservation) -> None:
+        with self._lock:
+            self._observation = observation
+        self._wake.set()
+
+    def take(self, now: float) -> Proposal:
+        with self._lock:
+            reply, self._reply = self._reply, None
+            if reply is not None:
+                self._counts["delivered"] += 1
+        return missing_proposal() if reply is None else reply
+
+    def counters(self) -> dict:
+        with self._lock:
+            return dict(self._counts)
+
+    def _run(self) -> None:
+        next_call = -math.inf
+        while not self._stopping.is_set():
+            self._wake.wait(0.05)
+            self._wake.clear()
+            pause = next_call - self._clock()
+            if pause > 0:
+                self._stopping.wait(pause)
+                continue
+            with self._lock:
+                observation, self._observation = self._observation, None
+            if observation is None:
+                continue
+            next_call = self._clock() + self._period_s
+            with self._lock:
+                self._counts["calls"] += 1
+            try:
+                reply = self._service(observation)
+            except Exception:  # noqa: BLE001 - a failing service delivers nothing; the gate sees MISSING
+                with self._lock:
+                    self._counts["errors"] += 1
+                continue
+            proposal = proposal_from_reply(reply, issued_s=observation.time_s, received_s=self._clock(),
+                                           source_id=self._source_id, context_id=self._context_id)
+            with self._lock:
+                self._counts["replies"] += 1
+                if self._reply is not None:
+                    self._counts["superseded"] += 1
+                self._reply = proposal
+
+
+Latency = Union[float, Callable[[int], float]]
+
+
+class LockstepClient:
+    """`AsyncClient`'s contract on the loop's own (simulated) clock, deterministic: `submit` calls the
+    service inline once per `period_s` of observation time, and the reply is received `latency_s` later
+    (a number, or a function of the call index: the fault tests make calls late). `take(now)` delivers the
+    newest reply received by `now`; older ones it passes over are counted as superseded."""
+
+    def __init__(self, service: Callable, *, source_id: int, context_id: int, period_s: float = POLICY_PERIOD_S,
+                 latency_s: Latency = 0.01):
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"LockstepClient.period_s must be finite and > 0, got {period_s}")
+        self._service = service
+        self._source_id, self._context_id = int(source_id), int(context_id)
+        self._period_s = float(period_s)
+        self._latency = latency_s if callable(latency_s) else (lambda _index, value=float(latency_s): value)
+        self._pending: list = []  # (received_s, proposal), in issue order
+        self._next_issue_s = -math.inf
+        self._counts = {"calls": 0, "replies": 0, "errors": 0, "superseded": 0, "delivered": 0}
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def submit(self, observation: SourceObservation) -> None:
+        if observation.time_s < self._next_issue_s:
+            return
+        self._next_issue_s = observation.time_s + self._period_s - 1e-9
+        index = self._counts["calls"]
+        self._counts["calls"] += 1
+        try:
+            reply = self._service(observation)
+        except Exception:  # noqa: BLE001 - as AsyncClient: nothing is delivered
+            self._counts["errors"] += 1
+            return
+        received_s = observation.time_s + float(self._latency(index))
+        self._pending.append((received_s, proposal_from_reply(reply, issued_s=observation.time_s, received_s=received_s,
+                                                              source_id=self._source_id, context_id=self._context_id)))
+        self._counts["replies"] += 1
+
+    def take(self, now: float) -> Proposal:
+        arrived = [item for item in self._pending if item[0] <= now]
+        if not arrived:
+            return missing_proposal()
+        self._pending = [item for item in self._pending if item[0] > now]
+        self._counts["superseded"] += len(arrived) - 1
+        self._counts["delivered"] += 1
+        return arrived[-1][1]
+
+    def counters(self) -> dict:
+        return dict(self._counts)
+
+
+# ------------------------------------------------------------------------------------------------ services
+
+def _schedule(mass, damping, stiffness) -> dict:
+    return {"mass": tuple(float(v) for v in mass), "damping": tuple(float(v) for v in damping),
+            "stiffness": tuple(float(v) for v in stiffness)}
+
+
+def scripted_stage(observation: SourceObservation) -> int:
+    """The next stage once the reference reached the current stage's goal; INSERT is the last one asked."""
+    if observation.binding >= 0 and observation.goal_reached and observation.stage < INSERT:
+        return observation.stage + 1
+    return observation.stage
+
+
+PACO_SCHEDULES = {  # per stage: (mass, damping, stiffness), axes (x, y, z, rx, ry, rz)
+    APPROACH: ((1, 1, 1, .1, .1, .1), (200, 200, 200, 8, 8, 8), (800, 800, 800, 20, 20, 20)),
+    ALIGN: ((1, 1, 1, .1, .1, .1), (120, 120, 150, 5, 5, 5), (300, 300, 300, 5, 5, 5)),  # envs.nominal COMPLIANT
+    INSERT: ((1, 1, 1, .1, .1, .1), (100, 100, 150, 5, 5, 5), (150, 150, 400, 2, 2, 2)),
+}
+PACO_REFERENCE_FORCE_N = 15.0  # the material force limit at which the lateral stiffness is not scaled
+
+
+def paco_service(observation: SourceObservation) -> dict:
+    """PaCo's proposal: the instructed port, the scripted stage, the stage's compliant schedule scaled for
+    the part's material, and a recovery cue when the lateral contact force nears the part's limit."""
+    stage = scripted_stage(observation)
+    mass, damping, stiffness = (np.array(v, dtype=np.float64) for v in PACO_SCHEDULES[min(stage, INSERT)])
+    scale = min(1.0, observation.material_force_limit_n / PACO_REFERENCE_FORCE_N)
+    stiffness[:2] *= scale
+    lateral = math.hypot(observation.wrench[0], observation.wrench[1])
+    cue = bool(math.isfinite(lateral) and lateral > 0.6 * observation.material_force_limit_n)
+    return {"binding": int(observation.instruction_target), "stage": int(stage), "recovery_cue": cue,
+            "binding_valid": True, **_schedule(mass, damping, stiffness)}
+
+
+NONSEMANTIC_SCHEDULE = ((1, 1, 1, .1, .1, .1), (300, 300, 300, 10, 10, 10), (1500, 1500, 1500, 30, 30, 30))
+
+
+def nearest_port(observation: SourceObservation) -> int:
+    ports = np.asarray(observation.believed_ports, dtype=np.float64)
+    distances = np.hypot(*(ports[:, :2] - np.asarray(observation.tcp_position)[None, :2]).T)
+    return int(np.argmin(distances))
+
+
+def nonsemantic_service(observation: SourceObservation) -> dict:
+    """The nonsemantic shield's proposal: one fixed schedule, the port nearest the TCP, no cue."""
+    return {"binding": nearest_port(observation), "stage": int(scripted_stage(observation)), "recovery_cue": False,
+            "binding_valid": True, **_schedule(*NONSEMANTIC_SCHEDULE)}
+
+
+ENERGY_TANK_FREE_STIFFNESS = (1500.0, 1500.0, 1200.0, 30.0, 30.0, 30.0)
+ENERGY_TANK_FORCE_SCALE_N = (1.0, 1.0, 2.0, 0.05, 0.05, 0.05)  # stiffness halves at this contact force/torque
+ENERGY_TANK_MASS = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1)
+ENERGY_TANK_DAMPING_RATIO = 0.9
+
+
+def energy_tank_service(observation: SourceObservation) -> dict:
+    """The energy-tank baseline's desired impedance: stiff in free space, softer as the contact force on
+    each axis grows, damping for a fixed ratio; the instructed port and the scripted stage."""
+    load = np.abs(np.nan_to_num(np.asarray(observation.wrench, dtype=np.float64), nan=0.0))
+    stiffness = np.asarray(ENERGY_TANK_FREE_STIFFNESS) / (1.0 + load / np.asarray(ENERGY_TANK_FORCE_SCALE_N))
+    mass = np.asarray(ENERGY_TANK_MASS)
+    damping = np.maximum(2.0 * ENERGY_TANK_DAMPING_RATIO * np.sqrt(stiffness * mass), 5.0)
+    return {"binding": int(observation.instruction_target), "stage": int(scripted_stage(observation)),
+            "recovery_cue": False, "binding_valid": True, **_schedule(mass, damping, stiffness)}
+
+
+# ------------------------------------------------------------------------------ the energy-tank controller
+
+class EnergyTankState(NamedTuple):
+    theta: Schedule  # applied over the interval ending now
+    tank_energy: float  # J
+
+
+class EnergyTankResult(NamedTuple):
+    state: EnergyTankState
+    theta: Schedule  # applied from now
+    fraction: float  # share of the desired change the tank paid for (1: all of it)
+    change_cost: float  # J drawn from the tank (negative: released into it)
+    damping_credit: float  # J the held damping dissipated over the interval
+
+
+def _stored(theta: Schedule, position, velocity) -> float:
+    return 0.5 * float(np.dot(theta.mass, velocity**2)) + 0.5 * float(np.dot(theta.stiffness, position**2))
+
+
+def energy_tank_init(config: ShieldConfig, theta: Schedule) -> EnergyTankState:
+    return EnergyTankState(theta=theta, tank_energy=float(config.tank_initial))
+
+
+def energy_tank_step(config: ShieldConfig, state: EnergyTankState, desired: Schedule, position, velocity,
+                     dt_s: float) -> EnergyTankResult:
+    """One sample of the classical tank-based variable impedance (no PaCo projection, no margin):
+
+    the tank gains the energy the held damping dissipated, `dt v^T D v`, then pays the change of the port's
+    stored energy `V(desired) - V(prev)` at the current (x, v); if that would drain it below `tank_min`
+    only the affordable fraction of the change is applied (V is affine in the schedule, so the fraction is
+    exact), and the tank is capped at `tank_max` (what does not fit is dissipated). The desired schedule is
+    clipped into the parameter box first; a non-finite one keeps the previous schedule."""
+    box = Schedule(np.clip(desired.mass, config.mass_min, config.mass_max),
+                   np.clip(desired.damping, config.damping_min, config.damping_max),
+                   np.clip(desired.stiffness, config.stiffness_min, config.stiffness_max))
+    previous = state.theta
+    if not all(np.all(np.isfinite(part)) for part in box):
+        box = previous
+    credit = float(dt_s * np.dot(previous.damping, velocity**2))
+    energy = min(state.tank_energy + credit, config.tank_max)
+    cost = _stored(box, position, velocity) - _stored(previous, position, velocity)
+    fraction = 1.0
+    if cost > 0 and energy - cost < config.tank_min:
+        fraction = max(0.0, (energy - config.tank_min) / cost)
+    theta = Schedule(*(p + fraction * (b - p) for p, b in zip(previous, box)))
+    energy = min(max(energy - fraction * cost, config.tank_min), config.tank_max)
+    return EnergyTankResult(EnergyTankState(theta, energy), theta, fraction, fraction * cost, credit)
+
+
+# ------------------------------------------------------------------------------------------------ registry
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One row of Table 4: the CLI name, the name its records carry (`hardware.report.METHOD_ORDER`), its
+    proposal service, its source id, and the supervisor the loop runs (`shield` or `energy_tank`)."""
+
+    name: str
+    record_name: str
+    service: Callable[[SourceObservation], dict]
+    source_id: int
+    supervisor: str
+
+
+METHODS: Mapping[str, Method] = {
+    "paco": Method("paco", "paco", paco_service, 10, "shield"),
+    "nonsemantic": Method("nonsemantic", "nonsemantic_shield", nonsemantic_service, 11, "shield"),
+    "energy-tank": Method("energy-tank", "energy_tank", energy_tank_service, 12, "energy_tank"),
+}
+
+
+def method(name: str) -> Method:
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of: {', '.join(METHODS)}")
+    return METHODS[name]
+
+
+def method_names(names: Sequence[str]) -> list:
+    """Expand `all` and check every name."""
+    expanded = []
+    for name in names:
+        for item in (METHODS if name == "all" else [name]):
+            method(item)
+            if item not in expanded:
+                expanded.append(item)
+    return expanded
