@@ -474,11 +474,23 @@ class InsertionEnv:
 
 
 def c_model_with_params(env: InsertionEnv, params: TaskParams) -> mujoco.MjModel:
-    """A C MuJoCo copy of one instance's model (for parity tests, the twin and rendering)."""
+    """A C MuJoCo model of one instance (parity tests, rendering, recordings).
+
+    Compiled from a spec whose geoms carry the instance's values, so C MuJoCo's bounding volumes (aabb,
+    rbound, BVH), which cull its collision pairs, are recomputed for the instance's geometry; writing the
+    values into an already compiled model would leave them stale and miss contacts at tight clearances.
+    """
     import numpy as np
 
+    from envs.scene import build_mjcf
+
     model = env.model(params)
-    mj = compile_scene(env.config.scene)
-    for field in ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_friction", "geom_solref", "geom_solimp"):
-        getattr(mj, field)[:] = np.asarray(getattr(model, field))
-    return mj
+    spec = mujoco.MjSpec.from_string(build_mjcf(env.config.scene))
+    fields = {"size": "geom_size", "pos": "geom_pos", "quat": "geom_quat", "rgba": "geom_rgba",
+              "friction": "geom_friction", "solref": "geom_solref", "solimp": "geom_solimp"}
+    values = {name: np.asarray(getattr(model, field), dtype=np.float64) for name, field in fields.items()}
+    for geom_id in range(env.mj_model.ngeom):
+        geom = spec.geom(mujoco.mj_id2name(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, geom_id))
+        for name in fields:
+            setattr(geom, name, values[name][geom_id])
+    return spec.compile()

@@ -53,7 +53,7 @@ def material_table(dtype=jnp.float32):
     """(friction (K,3), solref (K,2), solimp (K,5)) for the K materials, in `MATERIALS` order."""
     friction = np.array([[m.friction, 0.005, 0.0001] for m in MATERIALS])
     solref = np.array([[m.solref_timeconst_s, 1.0] for m in MATERIALS])
-    solimp = np.array([[0.95, 0.99, m.solimp_width_m, 0.5, 2.0] for m in MATERIALS])
+    solimp = np.array([[m.solimp_dmin, 0.99, m.solimp_width_m, 0.5, 2.0] for m in MATERIALS])
     return jnp.asarray(friction, dtype), jnp.asarray(solref, dtype), jnp.asarray(solimp, dtype)
 
 

@@ -39,15 +39,19 @@ class Material:
     name: str
     friction: float  # sliding friction coefficient
     solref_timeconst_s: float  # contact softness: MuJoCo solref time constant (>= 2 timesteps)
-    solimp_width_m: float  # penetration over which the impedance ramps up
+    solimp_dmin: float  # impedance at zero penetration (MuJoCo solimp[0]); lower is softer at first touch
+    solimp_width_m: float  # penetration over which the impedance ramps up to 0.99
     rgba: tuple
     force_limit_n: float  # the part's own admissible lateral force (semantic material family)
 
 
+# Contact softness is chosen so that working loads (a few N to tens of N) rest at micrometres of
+# penetration: MJX's box-box clipping drops contact points shallower than 1e-6 m (absolute thresholds in
+# mjx/_src/collision_convex.py), so a stiffer contact that C MuJoCo holds at 0.1 um chatters in MJX.
 MATERIALS = (
-    Material("rigid_plastic", 0.30, 0.004, 0.0005, (0.85, 0.85, 0.80, 1.0), 15.0),
-    Material("metal", 0.20, 0.003, 0.0002, (0.60, 0.62, 0.66, 1.0), 25.0),
-    Material("soft_rubber", 0.80, 0.010, 0.0020, (0.20, 0.20, 0.22, 1.0), 8.0),
+    Material("rigid_plastic", 0.30, 0.004, 0.50, 0.0020, (0.85, 0.85, 0.80, 1.0), 15.0),
+    Material("metal", 0.20, 0.004, 0.40, 0.0010, (0.60, 0.62, 0.66, 1.0), 25.0),
+    Material("soft_rubber", 0.80, 0.010, 0.95, 0.0020, (0.20, 0.20, 0.22, 1.0), 8.0),
 )
 MATERIAL_NAMES = tuple(m.name for m in MATERIALS)
 
@@ -203,7 +207,7 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
     inertia += list(config.carrier_armature[3:])
     kv = [2 * math.sqrt(k * m) for k, m in zip(kp, inertia)]
     solref = f"{material.solref_timeconst_s:.6g} 1"
-    solimp = f"0.95 0.99 {material.solimp_width_m:.6g}"
+    solimp = f"{material.solimp_dmin:.6g} 0.99 {material.solimp_width_m:.6g}"
     friction = f"{material.friction:.6g} 0.005 0.0001"
     L = config.block_half_width_m
     lines = [
