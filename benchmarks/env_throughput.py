@@ -43,9 +43,12 @@ def environment_rate(env, batch: int, steps: int, repeats: int):
     from envs.nominal import nominal_source
     from envs.tasks import sample_tasks
 
+    from envs.sharding import make_batch_rollout
+
     params = sample_tasks(jax.random.key(1), batch, env.config.scene, "easy")
     keys = jax.random.split(jax.random.key(2), batch)
-    rollout = jax.jit(jax.vmap(lambda p, k: env.rollout(p, k, nominal_source(), num_steps=steps, record=False)[2]))
+    batch_rollout = make_batch_rollout(env, nominal_source(), num_steps=steps)  # what sweeps run (CPU: chunked)
+    rollout = lambda p, k: batch_rollout(p, k)[0]  # noqa: E731
     first, run = _timed(rollout, params, keys, repeats=repeats)
     outcome = jax.device_get(rollout(params, keys))
     state = jax.eval_shape(jax.vmap(env.reset), params, keys)

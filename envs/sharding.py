@@ -74,15 +74,27 @@ def shard_batch(tree, mesh: Mesh):
     return jax.device_put(tree, batch_sharding(mesh))
 
 
+# XLA's CPU runtime deadlocks in jax's batched LAPACK Cholesky (MJX's Newton solver factors one 6x6 Hessian
+# per instance): at 4096 instances per call on 2 cores every thread parks in `jax::ParallelBatchMap` /
+# `BlockingCounter::Wait` (gdb, jax 0.10.2), while 2048 runs. On CPU a call therefore carries at most this
+# many instances per device; larger batches run as equal chunks of one compiled shape.
+CPU_INSTANCES_PER_CALL = 1024
+
+
 def make_batch_rollout(env: InsertionEnv, source: ProposalSource, *, mesh: Mesh | None = None,
-                       num_steps: int | None = None, record: bool = False):
+                       num_steps: int | None = None, record: bool = False, max_per_device: int | None = None):
     """A jitted `(params, keys) -> (outcomes, records or None)` over a batch, sharded over `mesh`.
 
     Inputs are padded to the device count and placed on the mesh; outputs come back for the real
-    instances only. Jit caches by shape, so a sweep of equal chunks compiles once.
+    instances only. A batch larger than `max_per_device` x devices (default: unlimited on accelerators,
+    `CPU_INSTANCES_PER_CALL` on CPU) runs in equal chunks; jit caches by shape, so that compiles once.
     """
     mesh = batch_mesh() if mesh is None else mesh
     sharding = batch_sharding(mesh)
+    if max_per_device is None and mesh.devices.flat[0].platform == "cpu":
+        max_per_device = CPU_INSTANCES_PER_CALL
+    if max_per_device is not None and max_per_device < 1:
+        raise ValueError(f"max_per_device must be >= 1, got {max_per_device}")
 
     def rollout_one(params, key):
         _, records, outcome = env.rollout(params, key, source, num_steps=num_steps, record=record)
@@ -90,11 +102,20 @@ def make_batch_rollout(env: InsertionEnv, source: ProposalSource, *, mesh: Mesh 
 
     batched = jax.jit(jax.vmap(rollout_one), in_shardings=(sharding, sharding), out_shardings=sharding)
 
-    def run(params, keys):
+    def run_padded(params, keys):
         (params, keys), size = pad_batch((params, keys), mesh.devices.size)
         outcome, records = batched(jax.device_put(params, sharding), jax.device_put(keys, sharding))
-        outcome = jax.tree.map(lambda x: x[:size], outcome)
-        records = None if records is None else jax.tree.map(lambda x: x[:size], records)
-        return outcome, records
+        return jax.tree.map(lambda x: x[:size], (outcome, records))
+
+    def run(params, keys):
+        size = batch_size((params, keys))
+        limit = size if max_per_device is None else max_per_device * mesh.devices.size
+        if size <= limit:
+            return run_padded(params, keys)
+        (params, keys), _ = pad_batch((params, keys), limit)
+        parts = [run_padded(*jax.tree.map(lambda x: x[start:start + limit], (params, keys)))
+                 for start in range(0, size, limit)]
+        joined = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+        return jax.tree.map(lambda x: x[:size], joined)
 
     return run

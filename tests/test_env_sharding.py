@@ -2,7 +2,8 @@
 
 Runs in a fresh interpreter with 8 fake CPU devices (`--xla_force_host_platform_device_count=8`, which
 must be set before JAX starts): the same 12 instances (padded to 16 on 8 devices) rolled out on a mesh of
-8 devices and on a mesh of 1 give identical outcomes, and the sharded inputs really are spread.
+8 devices and on a mesh of 1 give identical outcomes, and the sharded inputs really are spread; run in
+chunks (as CPU batches beyond `envs.sharding.CPU_INSTANCES_PER_CALL` are), they give the same again.
 """
 
 from __future__ import annotations
@@ -30,8 +31,12 @@ placed = shard_batch(padded, mesh8)
 spread = len({s.device for s in placed.start_offset.addressable_shards})
 out8, _ = make_batch_rollout(env, nominal_source(), mesh=mesh8, num_steps=120)(params, keys)
 out1, _ = make_batch_rollout(env, nominal_source(), mesh=mesh1, num_steps=120)(params, keys)
-same = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(out8), jax.tree.leaves(out1)))
+chunked, _ = make_batch_rollout(env, nominal_source(), mesh=mesh1, num_steps=120, max_per_device=5)(params, keys)
+equal = lambda x, y: all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+same = equal(out8, out1)
+same_chunked = equal(chunked, out1) and np.asarray(chunked.steps).shape == (12,)
 print(json.dumps({"devices": len(jax.devices()), "spread": spread, "size": int(size), "same": bool(same),
+                  "same_chunked": bool(same_chunked),
                   "rows": int(np.asarray(out8.steps).shape[0]), "steps": np.asarray(out8.steps).tolist()}))
 """
 
@@ -47,3 +52,4 @@ def test_outcomes_are_identical_on_eight_devices_and_on_one():
     assert report["rows"] == 12  # padding is dropped from the results
     assert all(steps == 120 or steps < 120 for steps in report["steps"]) and max(report["steps"]) > 0
     assert report["same"]
+    assert report["same_chunked"]  # 12 instances in chunks of 5 (the CPU path for large batches)
