@@ -77,12 +77,16 @@ def nominal_task(scene: SceneConfig, *, clearance_m: float = 0.0004, chamfer_m: 
         raise ValueError(f"target_port must be in [0, num_ports = {P}), got {target_port}")
     if not 0 <= material < len(MATERIALS):
         raise ValueError(f"material must be in [0, {len(MATERIALS)}), got {material}")
-    if not 0 < clearance_m < 2 * (scene.block_half_width_m - scene.peg_half_width_m) - 2 * chamfer_m:
-        raise ValueError(f"clearance_m must be > 0 and leave the block walls standing, got {clearance_m}")
     if not 0 < hole_depth_m <= scene.max_hole_depth_m:
         raise ValueError(f"hole_depth_m must be in (0, {scene.max_hole_depth_m}], got {hole_depth_m}")
-    if scene.chamfered and not 0 < chamfer_m < hole_depth_m:
-        raise ValueError(f"chamfer_m must be in (0, hole_depth_m = {hole_depth_m}) for a chamfered scene, got {chamfer_m}")
+    wall = scene.block_half_width_m - scene.peg_half_width_m  # block half width left around the peg
+    if not 0 < clearance_m < 2 * wall:
+        raise ValueError(f"clearance_m must be in (0, {2 * wall:g}) so the block walls stand, got {clearance_m}")
+    if scene.chamfered:
+        chamfer_limit = min(hole_depth_m, wall - clearance_m / 2)
+        if not 0 < chamfer_m < chamfer_limit:
+            raise ValueError(f"chamfer_m must be in (0, {chamfer_limit:g}): below the hole depth and inside the "
+                             f"block wall left by clearance_m = {clearance_m}, got {chamfer_m}")
     half = scene.peg_half_width_m + clearance_m / 2
     positions = scene.default_port_positions() if port_pos is None else np.asarray(port_pos, float)
     if positions.shape != (P, 3):
