@@ -1,14 +1,16 @@
 """The connector-insertion environment under the shield: pure `reset`, `step` and a scanned `rollout`.
 
-Owns `EnvConfig`, the state (`EnvState`, `Metrics`), what a proposal source sees (`Observation`), the
-per-sample record (`SampleRecord`), the per-trial result (`Outcome`, `Failure`) and `InsertionEnv`.
+Owns `EnvConfig`, the state (`EnvState`, `Metrics`), what a proposal source sees (`Observation`) and sends
+(`Proposal`, or a `Command` with its `Route` and force-control axes), the per-sample record (`SampleRecord`),
+the per-trial result (`Outcome`, `Failure`) and `InsertionEnv`.
 
 One 250 Hz control sample (`InsertionEnv.step`):
 
 1. the wrist force/torque (MuJoCo sensors at the flange site, with noise, bias and a first-order filter
    run at the physics rate) is tared, turned into the contact wrench on the connector and moved to the
    tip (the TCP), in world-aligned axes;
-2. `paco_jax.shield_step` gates the proposal, runs the governor, recovery, projection and tank;
+2. `paco_jax.shield_step` gates the proposal, runs the governor, recovery, projection and tank (or, for a
+   classical controller on the DIRECT route, `paco_jax.direct.direct_step`: box clip, governor as a monitor);
 3. Eq. 1 is integrated with the applied schedule (`paco_jax.admittance_step`) around the task reference,
    which moves toward the committed stage's goal over the committed binding's believed port position, at
    the stage's speed times the governor's velocity scale (and backs off upward in RETREAT);
@@ -36,12 +38,13 @@ import mujoco
 from mujoco import mjx
 
 from envs.model import SceneIndex, instance_model
-from envs.scene import HOME_TIP_HEIGHT_M, SceneConfig, compile_scene
+from envs.scene import HOME_TIP_HEIGHT_M, MATERIALS, SceneConfig, compile_scene
 from envs.tasks import SHIFT_DURATION_S, TaskParams
 from paco_jax.admittance import admittance_step
 from paco_jax.config import GovernorEvent, GovernorMode, ShieldConfig
+from paco_jax.direct import direct_step
 from paco_jax.shield import shield_init, shield_step
-from paco_jax.types import Proposal, ShieldInput, ShieldState, Trace
+from paco_jax.types import Proposal, Schedule, ShieldInput, ShieldState, Trace
 
 
 class Stage(enum.IntEnum):
@@ -52,15 +55,25 @@ class Stage(enum.IntEnum):
 
 
 class Failure(enum.IntEnum):
-    """Why a trial failed, in the order the checks are made (the first that applies is reported)."""
+    """Why a trial failed, in the order the checks are made (the first that applies is reported).
+
+    Passivity is not among them: the paper's task success is depth, lateral tolerance and no safety stop, and
+    an applied passivity violation counts against safety success (`Outcome.safety_success`).
+    """
 
     NONE = 0  # success
     SAFETY_STOP = 1  # governor stop (hard threshold, invalid state, held too long)
-    PASSIVITY = 2  # an applied sample broke the margin, the boxes, the tank bounds or the storage inequality
-    WRONG_PORT = 3  # inserted into a port the instruction did not name
-    LATERAL_ERROR = 4  # reached depth with the lateral error beyond tolerance
-    NO_PROPOSAL = 5  # the time ran out and no proposal was ever accepted
-    TIMEOUT = 6  # the time ran out (jammed, or too slow)
+    WRONG_PORT = 2  # inserted into a port the instruction did not name
+    LATERAL_ERROR = 3  # reached depth with the lateral error beyond tolerance
+    NO_PROPOSAL = 4  # the time ran out and no proposal was ever accepted
+    TIMEOUT = 5  # the time ran out (jammed, or too slow)
+
+
+class Route(enum.IntEnum):
+    """The runtime a command goes through."""
+
+    SHIELD = 0  # the full PaCo shield: gate, governor with recovery, projection, tank (`shield_step`)
+    DIRECT = 1  # a classical controller as published: box clip, governor as a monitor (`direct_step`)
 
 
 HARD_EVENTS = int(GovernorEvent.HARD_FORCE | GovernorEvent.HARD_TORQUE)
@@ -123,7 +136,8 @@ class Metrics(NamedTuple):
     peak_torque: jax.Array  # N m, |T| at the tip
     events: jax.Array  # int32 OR of every governor event mask
     hard_events: jax.Array  # int32 samples with a hard force/torque event
-    violations: jax.Array  # int32 applied samples that broke the contract
+    violations: jax.Array  # int32 applied samples breaking the Eq. 3 margin or the parameter box (paper's Viol.)
+    contract_violations: jax.Array  # int32 applied samples breaking any conclusion of Theorem 1
     accepted_any: jax.Array  # bool: some proposal passed the gate
     insert_time_s: jax.Array  # first time the target depth was reached (inf: never)
     depth: jax.Array  # m into the target port (mouth to tip)
@@ -179,6 +193,28 @@ class Observation(NamedTuple):
     believed_ports: jax.Array  # (P, 3) where the robot thinks the ports are
     instruction_target: jax.Array  # int32 the port the instruction names
     context_id: jax.Array  # int32
+    port_position: jax.Array  # (6,) the admittance port's offset x (Eq. 1)
+    port_velocity: jax.Array  # (6,) its velocity v
+    theta: Schedule  # the schedule applied over the interval ending now
+    material: jax.Array  # int32 index into envs.scene.MATERIALS (named by the instruction, visible)
+    material_force_limit_n: jax.Array  # the part's admissible lateral force
+    dt_s: jax.Array  # the control period
+
+
+class Command(NamedTuple):
+    """What a source sends each sample: a proposal and how the runtime treats it (`make_command`).
+
+    On `force_axes` (the Raibert-Craig selection I - S) the task reference does not move and Eq. 1 is driven
+    by `wrench - force_setpoint`: with zero stiffness on such an axis the port settles where the contact
+    wrench equals the setpoint (+Fz pushes the connector down). `tank_energy` is a DIRECT controller's own
+    tank level after the sample (NaN: it has none), booked by the Eq. 7 audit only.
+    """
+
+    proposal: Proposal
+    route: jax.Array  # int32 Route
+    force_setpoint: jax.Array  # (6,) N, N m
+    force_axes: jax.Array  # (6,) bool
+    tank_energy: jax.Array  # scalar J
 
 
 class Outcome(NamedTuple):
@@ -191,21 +227,52 @@ class Outcome(NamedTuple):
     peak_torque: jax.Array
     governor_events: jax.Array
     hard_events: jax.Array
-    passivity_violations: jax.Array
+    passivity_violations: jax.Array  # applied samples breaking Eq. 3 or the parameter box (the paper's Viol.)
+    contract_violations: jax.Array  # applied samples breaking any conclusion of Theorem 1 (boxes, margin, tank
+    #                                 bounds, Eq. 7 storage with the tank in the loop, Eq. 6 residual)
     time_to_insert_s: jax.Array  # inf where not inserted
     steps: jax.Array
 
 
 class ProposalSource(NamedTuple):
-    """A proposal source: `init(params) -> source_state`, `propose(obs, key, source_state) -> (Proposal, state)`."""
+    """A proposal source: `init(params) -> source_state`, `propose(obs, key, source_state) -> (out, state)`,
+    where `out` is a `Proposal` (through the shield) or a `Command`."""
 
     name: str
     init: Callable
     propose: Callable
 
 
+def make_command(proposal: Proposal, route=Route.SHIELD, force_setpoint=None, force_axes=None,
+                 tank_energy=None) -> Command:
+    """A `Command` with defaults: no force control, no own tank."""
+    dtype = proposal.theta.mass.dtype
+    return Command(proposal=proposal, route=jnp.asarray(route, jnp.int32),
+                   force_setpoint=jnp.zeros(6, dtype) if force_setpoint is None else jnp.asarray(force_setpoint, dtype),
+                   force_axes=jnp.zeros(6, bool) if force_axes is None else jnp.asarray(force_axes, bool),
+                   tank_energy=jnp.asarray(jnp.nan if tank_energy is None else tank_energy, dtype))
+
+
+def as_command(out) -> Command:
+    return out if isinstance(out, Command) else make_command(out)
+
+
 def _cross(a, b):
     return jnp.cross(a, b)
+
+
+def _margin_violation(config: ShieldConfig, trace: Trace, tolerance):
+    """An applied sample breaking the paper's Viol. criterion: the Eq. 3 margin or the parameter box."""
+    theta = trace.theta
+    lo = lambda v: jnp.asarray(v, theta.mass.dtype)  # noqa: E731
+    box_ok = (jnp.all(theta.mass >= lo(config.mass_min) - tolerance) & jnp.all(theta.mass <= lo(config.mass_max) + tolerance)
+              & jnp.all(theta.damping >= lo(config.damping_min) - tolerance)
+              & jnp.all(theta.damping <= lo(config.damping_max) + tolerance)
+              & jnp.all(theta.stiffness >= lo(config.stiffness_min) - tolerance)
+              & jnp.all(theta.stiffness <= lo(config.stiffness_max) + tolerance))
+    margin_ok = trace.margin_min >= 2 * config.d_margin - 1e-3
+    applied = ~trace.terminated & trace.dt_ok
+    return applied & ~(box_ok & margin_ok)
 
 
 def _violation(config: ShieldConfig, trace: Trace, port_residual, tolerance):
@@ -243,6 +310,7 @@ class InsertionEnv:
         self.connector_mass_kg = mass
         filter_tc = 1.0 / (2 * jnp.pi * config.sensor_cutoff_hz)
         self._alpha = float(config.scene.timestep_s / (config.scene.timestep_s + filter_tc))
+        self._force_limits = jnp.asarray([m.force_limit_n for m in MATERIALS], self.dtype)
 
     # ------------------------------------------------------------------------------------------ geometry
 
@@ -307,7 +375,7 @@ class InsertionEnv:
         inf = jnp.asarray(jnp.inf, dtype)
         depth, lateral, _ = self.insertion_state(params, data, 0.0)
         metrics = Metrics(peak_lateral_force=jnp.zeros((), dtype), peak_torque=jnp.zeros((), dtype),
-                          events=jnp.int32(0), hard_events=jnp.int32(0), violations=jnp.int32(0),
+                          events=jnp.int32(0), hard_events=jnp.int32(0), violations=jnp.int32(0), contract_violations=jnp.int32(0),
                           accepted_any=jnp.asarray(False), insert_time_s=inf, depth=depth, lateral_error=lateral,
                           wrong_port=jnp.asarray(False), done=jnp.asarray(False), failure=jnp.int32(Failure.NONE),
                           steps=jnp.int32(0))
@@ -347,7 +415,8 @@ class InsertionEnv:
         hold = (binding < 0) | (stage >= Stage.DONE)
         return jnp.where(hold, reference, goal)
 
-    def _move_reference(self, reference, goal, stage, mode, velocity_scale):
+    def _move_reference(self, reference, goal, stage, retreat_mode, velocity_scale, force_axes):
+        """Toward the goal at the stage's speed times the velocity scale; up in retreat; held on force axes."""
         cfg, dt = self.config, self.config.control_dt_s
         speed = jnp.select([stage == Stage.APPROACH, stage == Stage.ALIGN], [cfg.approach_speed, cfg.align_speed],
                            cfg.insert_speed) * velocity_scale
@@ -358,7 +427,7 @@ class InsertionEnv:
                            cfg.angular_speed * dt * velocity_scale)
         moved = reference + jnp.concatenate([step, angular])
         retreat = reference + jnp.asarray([0, 0, cfg.retreat_speed * dt, 0, 0, 0], reference.dtype)
-        return jnp.where(mode == GovernorMode.RETREAT, retreat, moved)
+        return jnp.where(force_axes, reference, jnp.where(retreat_mode, retreat, moved))
 
     def observe(self, state: EnvState) -> Observation:
         params = state.params
@@ -373,22 +442,36 @@ class InsertionEnv:
             goal_reached=(binding >= 0) & (jnp.linalg.norm(goal[:3] - state.reference[:3]) <= self.config.goal_tolerance_m),
             depth_estimate=believed[port, 2] - tip[2], governor_mode=state.shield.governor.mode,
             tank_energy=state.shield.tank_energy, believed_ports=believed, instruction_target=params.target_port,
-            context_id=params.context_id)
+            context_id=params.context_id, port_position=state.port_position, port_velocity=state.port_velocity,
+            theta=state.shield.theta, material=params.material,
+            material_force_limit_n=self._force_limits[params.material],
+            dt_s=jnp.asarray(self.config.control_dt_s, self.dtype))
 
-    def step(self, state: EnvState, proposal: Proposal) -> EnvState:
-        """One control sample (see the module docstring). A finished trial is returned unchanged."""
+    def step(self, state: EnvState, command) -> EnvState:
+        """One control sample (see the module docstring) for a `Proposal` (through the shield) or a `Command`.
+
+        Both runtimes are evaluated and the command's route selects one, so a batch may mix them under one
+        compile; the shield costs far less than the physics. A finished trial is returned unchanged.
+        """
         cfg, dtype, params = self.config, self.dtype, state.params
+        command = as_command(command)
         model = self.model(params)
         P = cfg.scene.num_ports
         time_s = state.time_s
-        inputs = self._shield_input(state.shield, proposal, state.wrench, state.port_position, state.port_velocity,
-                                    time_s, params.context_id, P)
-        shield, trace = shield_step(cfg.shield, state.shield, inputs)
-        port = admittance_step(trace.theta, state.port_position, state.port_velocity, state.wrench,
+        inputs = self._shield_input(state.shield, command.proposal, state.wrench, state.port_position,
+                                    state.port_velocity, time_s, params.context_id, P)
+        direct = command.route == Route.DIRECT
+        shielded = shield_step(cfg.shield, state.shield, inputs)
+        unshielded = direct_step(cfg.shield, state.shield, inputs, command.tank_energy)
+        shield, trace = jax.tree.map(lambda d, s: jnp.where(direct, d, s), unshielded, shielded)
+        force_axes = command.force_axes
+        setpoint = jnp.where(force_axes & jnp.all(jnp.isfinite(command.force_setpoint)), command.force_setpoint, 0)
+        port = admittance_step(trace.theta, state.port_position, state.port_velocity, state.wrench - setpoint,
                                cfg.control_dt_s, trace.velocity_scale)
         goal = self.stage_goal(params, shield.stage, shield.binding, state.reference)
-        reference = self._move_reference(state.reference, goal, shield.stage, trace.governor_mode,
-                                         trace.velocity_scale)
+        retreat_mode = (trace.governor_mode == GovernorMode.RETREAT) & ~direct
+        reference = self._move_reference(state.reference, goal, shield.stage, retreat_mode, trace.velocity_scale,
+                                         force_axes)
         command = reference + port.position
         command = jnp.where(jnp.all(jnp.isfinite(command)), command, state.last.command)  # never a non-finite target
 
@@ -411,7 +494,9 @@ class InsertionEnv:
         depth, lateral, other_depth = self.insertion_state(params, data, new_time)
         m = state.metrics
         lateral_force = jnp.linalg.norm(wrench[:2])
-        violation = _violation(cfg.shield, trace, port.residual, jnp.asarray(1e-4, dtype))
+        tolerance = jnp.asarray(1e-4, dtype)
+        violation = _margin_violation(cfg.shield, trace, tolerance)
+        contract_violation = _violation(cfg.shield, trace, port.residual, tolerance)
         reached = depth >= params.insertion_depth
         wrong = other_depth >= cfg.wrong_port_depth_m
         terminated = shield.terminated
@@ -420,14 +505,15 @@ class InsertionEnv:
         done = reached | wrong | terminated | timeout
         accepted_any = m.accepted_any | trace.accepted
         failure = jnp.select(
-            [terminated, violations > 0, wrong, reached & (lateral <= cfg.lateral_tolerance_m), reached, ~accepted_any],
-            [Failure.SAFETY_STOP, Failure.PASSIVITY, Failure.WRONG_PORT, Failure.NONE, Failure.LATERAL_ERROR,
-             Failure.NO_PROPOSAL], Failure.TIMEOUT).astype(jnp.int32)
+            [terminated, wrong, reached & (lateral <= cfg.lateral_tolerance_m), reached, ~accepted_any],
+            [Failure.SAFETY_STOP, Failure.WRONG_PORT, Failure.NONE, Failure.LATERAL_ERROR, Failure.NO_PROPOSAL],
+            Failure.TIMEOUT).astype(jnp.int32)
         metrics = Metrics(
             peak_lateral_force=jnp.maximum(m.peak_lateral_force, lateral_force),
             peak_torque=jnp.maximum(m.peak_torque, jnp.linalg.norm(wrench[3:])),
             events=m.events | trace.governor_events, hard_events=m.hard_events + ((trace.governor_events & HARD_EVENTS) != 0),
-            violations=violations, accepted_any=accepted_any,
+            violations=violations, contract_violations=m.contract_violations + contract_violation.astype(jnp.int32),
+            accepted_any=accepted_any,
             insert_time_s=jnp.where(reached & ~jnp.isfinite(m.insert_time_s), new_time, m.insert_time_s),
             depth=depth, lateral_error=lateral, wrong_port=wrong, done=done, failure=failure, steps=m.steps + 1)
         record = SampleRecord(shield=trace, wrench=state.wrench, pose=self.tip_pose(data), reference=reference,
@@ -449,6 +535,7 @@ class InsertionEnv:
                        failure=failure, depth=m.depth, lateral_error=m.lateral_error,
                        peak_lateral_force=m.peak_lateral_force, peak_torque=m.peak_torque,
                        governor_events=m.events, hard_events=m.hard_events, passivity_violations=m.violations,
+                       contract_violations=m.contract_violations,
                        time_to_insert_s=m.insert_time_s, steps=m.steps)
 
     def rollout(self, params: TaskParams, key, source: ProposalSource, *, num_steps: int | None = None,
@@ -465,8 +552,8 @@ class InsertionEnv:
 
         def body(carry, sample_key):
             state, source_state = carry
-            proposal, source_state = source.propose(self.observe(state), sample_key, source_state)
-            state = self.step(state, proposal)
+            out, source_state = source.propose(self.observe(state), sample_key, source_state)
+            state = self.step(state, out)
             return (state, source_state), (state.last if record else None)
 
         (state, _), records = jax.lax.scan(body, (state, source_state), jax.random.split(source_key, num_steps))

@@ -3,7 +3,8 @@
 Owns `batch_mesh` (a 1-D `jax.sharding.Mesh` over the devices, axis "batch"), `shard_batch` (places a
 batched pytree with `NamedSharding(mesh, P("batch"))`), `pad_batch` (repeats the last instance so the
 batch divides the device count; padded trials are dropped from the results) and `make_batch_rollout`,
-the one entry point sweeps use: `(params, keys) -> Outcome` (and optionally the stacked records).
+the one entry point sweeps use: `(params, keys[, source_state]) -> Outcome` (and optionally the stacked
+records).
 
 The same code runs on one device (a mesh of one) and on many; every instance is independent, so XLA
 partitions the vmapped rollout along the batch axis with no communication, and the per-trial outcomes do
@@ -83,7 +84,7 @@ CPU_INSTANCES_PER_CALL = 1024
 
 def make_batch_rollout(env: InsertionEnv, source: ProposalSource, *, mesh: Mesh | None = None,
                        num_steps: int | None = None, record: bool = False, max_per_device: int | None = None):
-    """A jitted `(params, keys) -> (outcomes, records or None)` over a batch, sharded over `mesh`.
+    """A jitted `(params, keys[, source_state]) -> (outcomes, records or None)` over a batch, sharded over `mesh`.
 
     Inputs are padded to the device count and placed on the mesh; outputs come back for the real
     instances only. A batch larger than `max_per_device` x devices (default: unlimited on accelerators,
@@ -96,24 +97,30 @@ def make_batch_rollout(env: InsertionEnv, source: ProposalSource, *, mesh: Mesh 
     if max_per_device is not None and max_per_device < 1:
         raise ValueError(f"max_per_device must be >= 1, got {max_per_device}")
 
-    def rollout_one(params, key):
-        _, records, outcome = env.rollout(params, key, source, num_steps=num_steps, record=record)
+    def rollout_one(params, key, source_state):
+        _, records, outcome = env.rollout(params, key, source, num_steps=num_steps, record=record,
+                                          source_state=source_state)
         return outcome, records
 
-    batched = jax.jit(jax.vmap(rollout_one), in_shardings=(sharding, sharding), out_shardings=sharding)
+    batched = jax.jit(jax.vmap(rollout_one), in_shardings=(sharding,) * 3, out_shardings=sharding)
 
-    def run_padded(params, keys):
-        (params, keys), size = pad_batch((params, keys), mesh.devices.size)
-        outcome, records = batched(jax.device_put(params, sharding), jax.device_put(keys, sharding))
+    def run_padded(params, keys, source_state):
+        (params, keys, source_state), size = pad_batch((params, keys, source_state), mesh.devices.size)
+        placed = jax.device_put((params, keys, source_state), sharding)
+        outcome, records = batched(*placed)
         return jax.tree.map(lambda x: x[:size], (outcome, records))
 
-    def run(params, keys):
-        size = batch_size((params, keys))
+    def run(params, keys, source_state=None):
+        """`source_state`: a batch of per-instance source states (default `source.init` of each instance)."""
+        if source_state is None:
+            source_state = jax.vmap(source.init)(params)
+        inputs = (params, keys, source_state)
+        size = batch_size(inputs)
         limit = size if max_per_device is None else max_per_device * mesh.devices.size
         if size <= limit:
-            return run_padded(params, keys)
-        (params, keys), _ = pad_batch((params, keys), limit)
-        parts = [run_padded(*jax.tree.map(lambda x: x[start:start + limit], (params, keys)))
+            return run_padded(*inputs)
+        inputs, _ = pad_batch(inputs, limit)
+        parts = [run_padded(*jax.tree.map(lambda x: x[start:start + limit], inputs))
                  for start in range(0, size, limit)]
         joined = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
         return jax.tree.map(lambda x: x[:size], joined)

@@ -1,0 +1,81 @@
+"""The unshielded runtime the classical baselines run under: `direct_step`, a drop-in for `shield_step`.
+
+A classical controller (fixed or rule admittance, a passivity observer, an energy-tank controller, force
+scheduling) is compared as published: no PaCo gate, projection, tank or recovery map. What every controller
+on the same workcell still has is kept, with the shield's own numbers:
+
+- the parameter box (actuator limits): the proposed schedule is clipped into it;
+- the force/torque governor as a monitor with the same thresholds: its events are recorded, and only the
+  workcell's safety rules act on them (hard force/torque, an invalid state or dt, or a hold longer than the
+  stale-command limit -> safety stop; a stale or non-finite wrench -> hold, velocity 0). There is no soft
+  slow-down, impact scaling or retreat.
+
+A present proposal with a finite schedule is used whatever its age, timing, binding flag or context; one
+that is missing or non-finite keeps the previous schedule (never a non-finite command). Stage and binding
+are taken from a usable proposal when they are in range.
+
+The trace has the shield's layout, so the same audit runs on every controller: `margin_min` (Eq. 3) and
+`storage_slack` (Eq. 7). A controller with its own energy tank reports the level after the sample
+(`tank_energy`, finite) and the audit books it as E_k; without one (NaN) E stays constant, so any storage a
+schedule switch injects beyond the damping credit shows as a negative slack. This is the JAX twin of
+`hardware.loop.EnergyTankSupervisor` without the tank, which there lives in the supervisor.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from paco_jax.config import CandidateKind, GateReason, GovernorMode, ShieldConfig
+from paco_jax.shield import (_const, _schedule_finite, _where_schedule, clip_to_box, damping_credit, governor_step,
+                             margin, state_valid, storage)
+from paco_jax.types import ShieldInput, ShieldState, Trace
+
+
+def direct_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, tank_energy=jnp.nan):
+    """One control sample without the shield (see the module docstring). Returns `(state, trace)`."""
+    dtype = state.tank_energy.dtype
+    c = lambda v: _const(v, dtype)  # noqa: E731
+    time_s = jnp.asarray(inputs.time_s, dtype)
+    dt_raw = jnp.asarray(inputs.dt_s, dtype)
+    dt_ok = jnp.isfinite(dt_raw) & (dt_raw > 0) & (dt_raw <= c(config.stale_command_s)) & jnp.isfinite(time_s)
+    dt_s = jnp.where(dt_ok, dt_raw, c(config.dt_s))
+    state_ok = state_valid(config, inputs.position, inputs.velocity, inputs.state_stamp_s, time_s)
+    position = jnp.where(state_ok, inputs.position, 0)
+    velocity = jnp.where(state_ok, inputs.velocity, 0)
+    theta_prev = state.theta
+
+    governed = governor_step(config, state.governor, inputs.wrench, inputs.wrench_stamp_s, state_ok, dt_ok,
+                             time_s, dt_s)
+    mode = governed.mode
+    stop = state.terminated | (mode == GovernorMode.STOP)
+    proposal = inputs.proposal
+    usable = proposal.present & _schedule_finite(proposal.theta)
+    theta = _where_schedule(usable & dt_ok & ~stop, clip_to_box(config, proposal.theta), theta_prev)
+    stage_ok = usable & (proposal.stage >= 0) & (proposal.stage < config.num_stages)
+    binding_ok = usable & (proposal.binding >= 0) & (proposal.binding < inputs.num_bindings)
+    stage = jnp.where(stage_ok, proposal.stage, state.stage).astype(jnp.int32)
+    binding = jnp.where(binding_ok, proposal.binding, state.binding).astype(jnp.int32)
+    velocity_scale = jnp.where(stop | (mode == GovernorMode.HOLD), 0, 1).astype(dtype)
+
+    reported = jnp.asarray(tank_energy, dtype)
+    energy = jnp.where(jnp.isfinite(reported) & dt_ok, reported, state.tank_energy)
+    credit = jnp.where(dt_ok, damping_credit(theta_prev, velocity, dt_s), 0)
+    switch_storage = storage(theta, position, velocity) - storage(theta_prev, position, velocity)
+    storage_slack = credit - (switch_storage + energy - state.tank_energy)
+    reasons = jnp.where(proposal.present, jnp.where(usable, 0, GateReason.NONFINITE), GateReason.MISSING)
+
+    new_state = state._replace(theta=theta, tank_energy=energy, stage=stage, binding=binding,
+                               governor=governed.state, prev_position=position, prev_velocity=velocity,
+                               has_prev=state_ok & dt_ok, terminated=stop)
+    trace = Trace(source_id=jnp.where(usable, proposal.source_id, -1).astype(jnp.int32),
+                  candidate=jnp.where(usable, CandidateKind.FRESH, CandidateKind.LATCHED).astype(jnp.int32),
+                  accepted=usable, latched=~usable, gate_reasons=reasons.astype(jnp.int32),
+                  freshness_s=jnp.where(proposal.present, time_s - proposal.issued_s, jnp.nan).astype(dtype),
+                  context_ok=jnp.asarray(True), binding_ok=binding_ok, recovery=jnp.asarray(False),
+                  residual=jnp.zeros((), dtype), beta=jnp.ones((), dtype), tank_energy=energy,
+                  tank_charge=jnp.maximum(switch_storage, 0).astype(dtype), damping_credit=credit.astype(dtype),
+                  storage_slack=storage_slack.astype(dtype), theta=theta,
+                  margin_min=jnp.min(margin(theta.mass, theta.damping, theta_prev.mass, dt_s)),
+                  governor_mode=mode, governor_events=governed.events, velocity_scale=velocity_scale,
+                  stage=stage, binding=binding, dt_ok=dt_ok, terminated=stop)
+    return new_state, trace
