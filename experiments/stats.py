@@ -1,4 +1,4 @@
-"""Confidence intervals for the tables: Wilson score intervals for rates, paired exact tests later.
+"""Statistics for the tables: Wilson score intervals for rates, the exact McNemar test for paired trials.
 
 Pure Python (no JAX), so the robot report can use it too.
 """
@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 Z_95 = 1.959963984540054  # two-sided 95% normal quantile
+_EXACT_LIMIT = 5000  # discordant pairs up to which the binomial tail is summed in exact integers
 
 
 def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float, float]:
@@ -31,3 +32,48 @@ def rate_with_interval(successes: int, trials: int, digits: int = 3) -> str:
     low, high = wilson_interval(successes, trials)
     rate = successes / trials if trials else float("nan")
     return f"{rate:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def binomial_lower_tail_half(k: int, n: int) -> float:
+    """P(X <= k) for X ~ Binomial(n, 1/2): exact integer sums up to `_EXACT_LIMIT` trials, log-space beyond."""
+    if not (isinstance(n, int) and isinstance(k, int) and n >= 0):
+        raise ValueError(f"binomial tail: n must be an integer >= 0 and k an integer, got k={k!r}, n={n!r}")
+    if k < 0:
+        return 0.0
+    if k >= n:
+        return 1.0
+    if n <= _EXACT_LIMIT:
+        return sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2) for i in range(k + 1)]
+    top = max(logs)
+    return math.exp(top) * math.fsum(math.exp(value - top) for value in logs)
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant pair counts b and c.
+
+    Under the null each discordant pair falls either way with probability 1/2, so min(b, c) is binomial
+    (b + c, 1/2) and the two-sided p-value doubles its lower tail (capped at 1); with no discordant pairs
+    there is no evidence either way (p = 1).
+    """
+    for name, value in (("b", b), ("c", c)):
+        if not (isinstance(value, int) and value >= 0):
+            raise ValueError(f"mcnemar_exact: {name} must be an integer >= 0, got {value!r}")
+    if b + c == 0:
+        return 1.0
+    return min(1.0, 2.0 * binomial_lower_tail_half(min(b, c), b + c))
+
+
+def paired_counts(first, second) -> tuple[int, int]:
+    """(b, c) for two paired boolean sequences: b = first only, c = second only."""
+    first, second = [bool(x) for x in first], [bool(x) for x in second]
+    if len(first) != len(second):
+        raise ValueError(f"paired_counts: the sequences must pair up, got lengths {len(first)} and {len(second)}")
+    b = sum(1 for x, y in zip(first, second) if x and not y)
+    c = sum(1 for x, y in zip(first, second) if y and not x)
+    return b, c
+
+
+def format_p(p: float) -> str:
+    """'p=0.021', 'p=1.000', 'p<0.001'."""
+    return "p<0.001" if p < 0.001 else f"p={p:.3f}"

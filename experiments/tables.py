@@ -1,9 +1,10 @@
 """Writing a result table: CSV, Markdown and LaTeX side by side, with the run's provenance.
 
 Owns `Table` (columns, rows, provenance) and `write_table`. Every file records the seed, the git
-revision (with a "+dirty" mark when the tree has uncommitted changes), the JAX backend/device, the command
-and the UTC time, so a number can always be traced to the code that produced it. Files are written to a
-temporary name and renamed, so an interrupted run never leaves a half-written table.
+revision (with a "+dirty" mark when the tree has uncommitted changes), the JAX backend/device and, unless a
+table asks to be reproducible byte for byte, the command and the UTC time, so a number can always be traced
+to the code that produced it. Files are written to a temporary name and renamed, so an interrupted run
+never leaves a half-written table.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class Table:
         return buffer.getvalue()
 
     def latex(self) -> str:
-        escape = lambda s: (s.replace("\\", "\\textbackslash{}").replace("&", "\\&").replace("%", "\\%")  # noqa: E731
+        escape = lambda s: (s.replace("\\", "\\textbackslash{}").replace("&", "\\&").replace("%", "\\%")
                             .replace("_", "\\_").replace("#", "\\#"))
         lines = [f"% {key}: {value}" for key, value in self.provenance.items()]
         lines += ["\\begin{tabular}{l" + "r" * (len(self.columns) - 1) + "}", "\\toprule",
@@ -68,14 +69,29 @@ def git_revision() -> str:
         return "unknown"
 
 
-def provenance(seed: int, **extra) -> dict[str, str]:
+def device_description() -> str:
+    """'cpu: cpu x2', 'gpu: NVIDIA H100 80GB HBM3 x1': the backend, the first device's kind, the count."""
     import jax
 
     device = jax.devices()[0]
-    info = {"seed": str(seed), "git": git_revision(),
-            "device": f"{jax.default_backend()}: {getattr(device, 'device_kind', str(device))} x{jax.device_count()}",
-            "jax": jax.__version__, "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
-            "utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+    return f"{jax.default_backend()}: {getattr(device, 'device_kind', str(device))} x{jax.device_count()}"
+
+
+def provenance(seed: int, *, git: str | None = None, command: bool = True, wall_clock: bool = True,
+               **extra) -> dict[str, str]:
+    """Seed, git revision (`git` overrides the checkout's), device, jax version, and `extra`.
+
+    `command` adds the command line and `wall_clock` the UTC time; a table that must come out byte for
+    byte the same from a resumed run leaves both out (its settings, in `extra`, say what the command did).
+    """
+    import jax
+
+    info = {"seed": str(seed), "git": git_revision() if git is None else git, "device": device_description(),
+            "jax": jax.__version__}
+    if command:
+        info["command"] = " ".join([Path(sys.argv[0]).name] + sys.argv[1:])
+    if wall_clock:
+        info["utc"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     info.update({key: str(value) for key, value in extra.items()})
     return info
 
