@@ -68,11 +68,33 @@ def pad_batch(tree, multiple: int):
 
 
 def shard_batch(tree, mesh: Mesh):
-    """Place a batched pytree along the mesh's batch axis (its size must divide the device count)."""
+    """Place a batched pytree along the mesh's batch axis (its size must divide the device count).
+
+    With one process this is `device_put`. With several (after `jax.distributed.initialize`) every process
+    holds the whole batch (sweeps build it from the seed, so it is the same everywhere) and contributes the
+    rows of its own devices.
+    """
     size, count = batch_size(tree), mesh.devices.size
     if size % count:
         raise ValueError(f"batch size {size} is not a multiple of the device count {count}: use pad_batch")
-    return jax.device_put(tree, batch_sharding(mesh))
+    sharding = batch_sharding(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def place(leaf):
+        host = np.asarray(leaf) if not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key) else leaf
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(place, tree)
+
+
+def gather_batch(tree):
+    """Every row of a batch on this process: a no-op with one process, an all-gather with several."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 # XLA's CPU runtime deadlocks in jax's batched LAPACK Cholesky (MJX's Newton solver factors one 6x6 Hessian
@@ -106,8 +128,7 @@ def make_batch_rollout(env: InsertionEnv, source: ProposalSource, *, mesh: Mesh 
 
     def run_padded(params, keys, source_state):
         (params, keys, source_state), size = pad_batch((params, keys, source_state), mesh.devices.size)
-        placed = jax.device_put((params, keys, source_state), sharding)
-        outcome, records = batched(*placed)
+        outcome, records = gather_batch(batched(*shard_batch((params, keys, source_state), mesh)))
         return jax.tree.map(lambda x: x[:size], (outcome, records))
 
     def run(params, keys, source_state=None):
