@@ -61,6 +61,20 @@ def chunk_name(chunk: int) -> str:
     return f"chunk-{chunk:05d}.npz"
 
 
+def chunk_items(items: int, chunk_size: int, chunk: int) -> np.ndarray:
+    """The item indices of chunk `chunk` of a sweep over `items` items."""
+    count = -(-items // chunk_size)
+    if not 0 <= chunk < count:
+        raise ValueError(f"chunk must be in [0, {count}), got {chunk}")
+    return np.arange(chunk * chunk_size, min(items, (chunk + 1) * chunk_size), dtype=np.int64)
+
+
+def padded_chunk_items(items: int, chunk_size: int, chunk: int) -> np.ndarray:
+    """`chunk_items` padded to `chunk_size` by repeating the last item: what the chunk function receives."""
+    real = chunk_items(items, chunk_size, chunk)
+    return np.concatenate([real, np.full(chunk_size - len(real), real[-1], np.int64)])
+
+
 def canonical(manifest: dict) -> dict:
     """The manifest as JSON gives it back (tuples become lists), so a stored one compares equal."""
     return json.loads(json.dumps(manifest, sort_keys=True))
@@ -154,14 +168,11 @@ class Sweep:
 
     def chunk_items(self, chunk: int) -> np.ndarray:
         """The real item indices of chunk `chunk` (the last chunk may hold fewer than `chunk_size`)."""
-        if not 0 <= chunk < self.num_chunks:
-            raise ValueError(f"chunk must be in [0, {self.num_chunks}), got {chunk}")
-        return np.arange(chunk * self.chunk_size, min(self.items, (chunk + 1) * self.chunk_size), dtype=np.int64)
+        return chunk_items(self.items, self.chunk_size, chunk)
 
     def padded_items(self, chunk: int) -> np.ndarray:
         """`chunk_items` padded to `chunk_size` by repeating the last item."""
-        real = self.chunk_items(chunk)
-        return np.concatenate([real, np.full(self.chunk_size - len(real), real[-1], np.int64)])
+        return padded_chunk_items(self.items, self.chunk_size, chunk)
 
     def chunk_path(self, chunk: int) -> Path:
         return self.folder / chunk_name(chunk)
@@ -313,8 +324,7 @@ def finished_item(folder, index: int) -> dict | None:
     if not 0 <= index < items:
         raise ValueError(f"item index must be in [0, {items}), got {index}")
     chunk = index // chunk_size
-    indices = np.arange(chunk * chunk_size, min(items, (chunk + 1) * chunk_size), dtype=np.int64)
-    loaded = load_chunk(folder / chunk_name(chunk), digest(stored), indices)
+    loaded = load_chunk(folder / chunk_name(chunk), digest(stored), chunk_items(items, chunk_size, chunk))
     if loaded is None:
         return None
     return {key: value[index - chunk * chunk_size] for key, value in loaded[0].items()}

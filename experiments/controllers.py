@@ -1,0 +1,369 @@
+"""Table 1 (bottom): the classical controllers and PaCo on the same connector trials.
+
+Owns `ControllerSettings`, the matched-trial scheme (`trial_tasks`, `trial_keys`, `item_of`), the sweep
+(`controller_manifest`, `open_controller_sweep`, `run_sweep`), the table (`controller_table`) and `run`.
+
+Matched trials: instance i (0..trials-1) has the same `TaskParams` and the same rollout key for every
+controller. Difficulties cycle easy, medium, hard (instance i is `DIFFICULTY_ORDER[i % 3]`; 192 trials are
+64 of each); the instances of one difficulty are `envs.tasks.sample_tasks(fold_in(task key, d), count)` and
+the rollout key of instance i is `fold_in(rollout key, i)`, both from `jax.random.key(seed)`, so an instance
+does not depend on how the sweep is chunked. Every controller runs in one compiled batch rollout: the
+switch source `proposals.switch_source(controllers)` with a per-trial state that picks the controller.
+The sweep's items are instance-major (item t is instance t // C under controller t % C), so a chunk holds
+whole matched sets.
+
+Columns: Task, Safe and Viol. (trials with a passivity violation, the paper's column) are rates with Wilson
+95% intervals; Contract counts trials breaking any part of the Theorem 1 check; time to insert is the mean
+over successes; peak lateral force the mean over all trials; "vs PaCo" is the exact McNemar test of Task
+success against PaCo on the same instances. The paper's Table 1 bottom is printed beside ours, labelled as
+the paper's. The table files hold no wall-clock time (timing goes to the console and `timing.json`), so a
+resumed sweep writes the same bytes as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.stats import format_p, mcnemar_exact, paired_counts, rate_with_interval
+from experiments.sweep import Sweep, open_sweep
+from experiments.tables import Table, device_description, git_revision, provenance, write_table
+
+SWEEP_NAME = "table1_bottom"
+TABLE_NAME = "table1_bottom"
+DIFFICULTY_ORDER = ("easy", "medium", "hard")
+TRIAL_SCHEME = 1  # bump when the instance/key derivation changes: old sweeps then refuse to resume
+MAX_TRIALS = 10**6
+MAX_CHUNK = 10**6
+REFERENCE = "paco"  # the paired comparison is against this controller
+
+# The paper's Table 1 bottom (tab:runtime, "Controller comparison, N=192 each"): Task, Safe, Viol. These are
+# the paper's reported numbers, shown for comparison only; the nonsemantic controller has no row there.
+PAPER_TABLE1_BOTTOM = {
+    "fixed-admittance": ("0.000", "0.979", "0.000"),
+    "rule-admittance": ("0.255", "1.000", "0.000"),
+    "passivity-observer": ("0.250", "0.990", "0.000"),
+    "energy-tank": ("0.260", "0.995", "0.000"),
+    "force-scheduling": ("0.000", "0.958", "0.000"),
+    "paco": ("0.318", "0.953", "0.000"),
+}
+
+
+def _table1_controllers() -> tuple:
+    from proposals import TABLE1_CONTROLLERS
+
+    return tuple(TABLE1_CONTROLLERS)
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSettings:
+    trials: int = 192  # matched instances; every controller runs each of them
+    seed: int = 2026
+    controllers: tuple = None  # default: proposals.TABLE1_CONTROLLERS, in the table's order
+    chunk: int = 84  # rollouts (instance x controller) per compiled batch and per saved chunk
+
+    def __post_init__(self):
+        from proposals import source_names
+
+        if not (isinstance(self.trials, int) and 1 <= self.trials <= MAX_TRIALS):
+            raise ValueError(f"controller setting trials must be an integer in [1, {MAX_TRIALS}], got {self.trials!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed <= 2**32 - 1):
+            raise ValueError(f"controller setting seed must be an integer in [0, 2^32 - 1], got {self.seed!r}")
+        if not (isinstance(self.chunk, int) and 1 <= self.chunk <= MAX_CHUNK):
+            raise ValueError(f"controller setting chunk must be an integer in [1, {MAX_CHUNK}], got {self.chunk!r}")
+        controllers = _table1_controllers() if self.controllers is None else self.controllers
+        if isinstance(controllers, str) or not all(isinstance(name, str) for name in controllers):
+            raise ValueError(f"controller setting controllers must be a sequence of source names, got {controllers!r}")
+        controllers = tuple(controllers)
+        known = source_names()
+        unknown = [name for name in controllers if name not in known]
+        if not controllers or unknown:
+            raise ValueError(f"controller setting controllers must be a non-empty subset of {sorted(known)}, "
+                             f"got unknown {unknown}" if unknown else "controller setting controllers is empty")
+        if len(set(controllers)) != len(controllers):
+            raise ValueError(f"controller setting controllers must not repeat a name, got {list(controllers)}")
+        object.__setattr__(self, "controllers", controllers)
+
+    @property
+    def items(self) -> int:
+        return self.trials * len(self.controllers)
+
+
+# ------------------------------------------------------------------------------------------ matched trials
+
+
+def difficulty_of(instance: int) -> str:
+    return DIFFICULTY_ORDER[instance % len(DIFFICULTY_ORDER)]
+
+
+def trial_tasks(seed: int, trials: int, scene):
+    """`TaskParams` of every instance (leading axis `trials`), as numpy arrays."""
+    from envs.tasks import sample_tasks
+
+    task_root = jax.random.fold_in(jax.random.key(seed), 0)
+    step = len(DIFFICULTY_ORDER)
+    levels = [(level, jax.device_get(sample_tasks(jax.random.fold_in(task_root, level),
+                                                  len(range(level, trials, step)), scene, difficulty)))
+              for level, difficulty in enumerate(DIFFICULTY_ORDER) if level < trials]
+    leaves = [jax.tree.leaves(batch) for _, batch in levels]
+    interleaved = []
+    for field, first in enumerate(leaves[0]):
+        out = np.empty((trials,) + first.shape[1:], first.dtype)
+        for (level, _), level_leaves in zip(levels, leaves):
+            out[level::step] = level_leaves[field]
+        interleaved.append(out)
+    return jax.tree.unflatten(jax.tree.structure(levels[0][1]), interleaved)
+
+
+def trial_keys(seed: int, instances):
+    """The rollout key of each instance in `instances` (a typed key array)."""
+    rollout_root = jax.random.fold_in(jax.random.key(seed), 1)
+    return jax.vmap(lambda i: jax.random.fold_in(rollout_root, i))(jnp.asarray(instances, jnp.uint32))
+
+
+def item_of(instance: int, controller: int, num_controllers: int) -> int:
+    """The sweep item of (instance, controller): instance-major."""
+    return instance * num_controllers + controller
+
+
+# -------------------------------------------------------------------------------------------------- sweep
+
+
+def controller_manifest(settings: ControllerSettings) -> dict:
+    """Every setting that decides the sweep's outcomes (the sweep refuses to resume if one differs)."""
+    from envs.insertion import EnvConfig
+
+    return {"table": TABLE_NAME, "trial_scheme": TRIAL_SCHEME, "controllers": list(settings.controllers),
+            "trials": settings.trials, "seed": settings.seed, "chunk": settings.chunk,
+            "difficulties": list(DIFFICULTY_ORDER), "env_config": repr(EnvConfig()),
+            "x64": bool(jax.config.jax_enable_x64), "platform": jax.default_backend()}
+
+
+def settings_from_manifest(manifest: dict) -> ControllerSettings:
+    """The settings a stored manifest was made with (`paco view` rebuilds trials from them)."""
+    try:
+        return ControllerSettings(trials=manifest["trials"], seed=manifest["seed"],
+                                  controllers=tuple(manifest["controllers"]), chunk=manifest["chunk"])
+    except KeyError as missing:
+        raise ValueError(f"the manifest has no field {missing}: it is not a controllers sweep") from None
+
+
+def open_controller_sweep(settings: ControllerSettings, out_dir, *, fresh: bool = False) -> Sweep:
+    """Open `<out_dir>/table1_bottom/` for these settings; a mismatching stored sweep fails here, before work."""
+    return open_sweep(out_dir, SWEEP_NAME, controller_manifest(settings), items=settings.items,
+                      chunk_size=settings.chunk, fresh=fresh)
+
+
+@functools.lru_cache(maxsize=2)
+def compiled_batch(controllers: tuple, record: bool = False):
+    """(env, switch source, batch rollout) for these controllers; cached so one process compiles once.
+
+    `record=True` also returns every sample's record; `paco view` replays a trial's whole chunk with it,
+    since a trial's contact transients depend on float rounding, which only the same program and batch
+    reproduce bit for bit.
+    """
+    from envs.insertion import EnvConfig, InsertionEnv
+    from envs.sharding import make_batch_rollout
+    from proposals import switch_source
+
+    env = InsertionEnv(EnvConfig())
+    switch = switch_source(list(controllers))
+    return env, switch, make_batch_rollout(env, switch, record=record)
+
+
+def switch_states(switch, params, controller_index):
+    """The switch source's state for each trial of a batch (`controller_index` int32 per trial)."""
+    from proposals import switch_state
+
+    return jax.vmap(lambda p, index: switch_state(switch, p, index))(params, controller_index)
+
+
+def rollout_items(settings: ControllerSettings, items: np.ndarray, tasks, *, record: bool = False):
+    """(outcomes, records or None) of the sweep items `items`, in one call of the compiled batch."""
+    _, switch, rollout = compiled_batch(settings.controllers, record)
+    count = len(settings.controllers)
+    instances, controller_index = items // count, (items % count).astype(np.int32)
+    params = jax.tree.map(lambda leaf: jnp.asarray(leaf[instances]), tasks)
+    keys = trial_keys(settings.seed, instances)
+    return rollout(params, keys, switch_states(switch, params, jnp.asarray(controller_index)))
+
+
+def chunk_function(settings: ControllerSettings, chunk_seconds: list):
+    """`padded item indices -> outcome arrays`, for `Sweep.run`; appends each call's wall time."""
+    env, _, _ = compiled_batch(settings.controllers)
+    tasks = trial_tasks(settings.seed, settings.trials, env.config.scene)
+
+    def compute(items: np.ndarray) -> dict:
+        started = time.perf_counter()
+        outcome, _ = rollout_items(settings, items, tasks)
+        arrays = {name: np.asarray(value) for name, value in jax.device_get(outcome)._asdict().items()}
+        chunk_seconds.append(time.perf_counter() - started)
+        return arrays
+
+    return compute
+
+
+def by_controller(outcomes: dict, settings: ControllerSettings) -> dict[str, dict]:
+    """Controller name -> field -> array over instances 0..trials-1."""
+    count = len(settings.controllers)
+    return {name: {field: values.reshape((settings.trials, count) + values.shape[1:])[:, index]
+                   for field, values in outcomes.items()}
+            for index, name in enumerate(settings.controllers)}
+
+
+# -------------------------------------------------------------------------------------------------- table
+
+
+COLUMNS = ["Controller", "N", "Task", "Safe", "Viol.", "Contract", "Time to insert (s)", "Peak lateral F (N)",
+           "Task vs PaCo: b/c, exact McNemar", "Paper Task / Safe / Viol.", "Failures"]
+
+
+def _failures(failure: np.ndarray) -> str:
+    from envs.insertion import Failure
+
+    counts = {Failure(int(code)).name.lower(): int(np.sum(failure == code)) for code in np.unique(failure)
+              if code != Failure.NONE}
+    return ", ".join(f"{name} {number}" for name, number in sorted(counts.items())) or "-"
+
+
+def controller_row(name: str, outcome: dict, reference: dict | None) -> list[str]:
+    from proposals import DISPLAY_NAMES
+
+    n = len(outcome["success"])
+    success = np.asarray(outcome["success"], bool)
+    inserted = success & np.isfinite(outcome["time_to_insert_s"])
+    if reference is None or name == REFERENCE:
+        paired = "-"
+    else:
+        b, c = paired_counts(success, np.asarray(reference["success"], bool))
+        paired = f"{b}/{c}, {format_p(mcnemar_exact(b, c))}"
+    paper = PAPER_TABLE1_BOTTOM.get(name)
+    return [DISPLAY_NAMES[name], str(n), rate_with_interval(int(success.sum()), n),
+            rate_with_interval(int(np.sum(outcome["safety_success"])), n),
+            rate_with_interval(int(np.sum(outcome["passivity_violations"] > 0)), n),
+            rate_with_interval(int(np.sum(outcome["contract_violations"] > 0)), n),
+            f"{np.mean(outcome['time_to_insert_s'][inserted]):.2f}" if inserted.any() else "-",
+            f"{np.mean(outcome['peak_lateral_force']):.2f}",
+            paired, " / ".join(paper) if paper else "-", _failures(outcome["failure"])]
+
+
+def git_note(notes) -> str:
+    """The code revision(s) the chunks were computed at: one, or each with its chunk range."""
+    revisions = []
+    for chunk, note in enumerate(notes):
+        if revisions and revisions[-1][0] == note:
+            revisions[-1][2] = chunk
+        else:
+            revisions.append([note, chunk, chunk])
+    if len(revisions) == 1:
+        return revisions[0][0]
+    return ", ".join(f"{note} (chunks {first}-{last})" for note, first, last in revisions)
+
+
+def env_config_label() -> str:
+    """'EnvConfig() defaults, sha256 0123456789ab': the sweep's environment (its full repr is in manifest.json)."""
+    from envs.insertion import EnvConfig
+
+    return f"EnvConfig() defaults, sha256 {hashlib.sha256(repr(EnvConfig()).encode()).hexdigest()[:12]}"
+
+
+def controller_table(settings: ControllerSettings, outcomes: dict, notes) -> Table:
+    """The table from the concatenated sweep outcomes (deterministic: same outcomes, same bytes)."""
+    per = by_controller(outcomes, settings)
+    reference = per.get(REFERENCE)
+    rows = [controller_row(name, per[name], reference) for name in settings.controllers]
+    per_difficulty = ", ".join(f"{len(range(level, settings.trials, 3))} {name}"
+                               for level, name in enumerate(DIFFICULTY_ORDER))
+    notes_text = [
+        (f"Matched trials: the same {settings.trials} instances ({per_difficulty}) and rollout keys for every "
+         f"controller, seed {settings.seed}."),
+        ("Task: inserted 4.5 mm, lateral error <= 0.5 mm, no safety stop. Safe: no safety stop, no hard threshold "
+         "event, no passivity violation. Viol.: trials with a sample breaking the Eq. 3 margin or the parameter "
+         "box. Contract: trials breaking any part of the Theorem 1 check (boxes, margin, tank bounds, Eq. 7 "
+         "storage, Eq. 6 residual). Rates with Wilson 95% intervals."),
+        "Time to insert: mean over successes. Peak lateral F: mean over trials of the peak |(Fx, Fy)|.",
+        ("Task vs PaCo: b = trials this controller inserted and PaCo did not, c = the reverse, on the same "
+         "instances; p from the two-sided exact McNemar (binomial) test." if reference is not None else
+         "Task vs PaCo: PaCo is not among the controllers of this run."),
+        ("Paper Task / Safe / Viol.: the paper's Table 1 bottom (N=192 each), its reported values, not computed "
+         "here; '-' where the paper has no row."),
+    ]
+    return Table(name=TABLE_NAME, title="Table 1 (bottom): controller comparison on matched connector trials",
+                 columns=COLUMNS, rows=rows, notes=notes_text,
+                 provenance=provenance(settings.seed, git=git_note(notes), command=False, wall_clock=False,
+                                       trials_per_controller=settings.trials, chunk=settings.chunk,
+                                       controllers=",".join(settings.controllers), env_config=env_config_label()))
+
+
+def paper_table() -> Table:
+    """The paper's Table 1 bottom as it reports it (for the console, beside ours)."""
+    from proposals import DISPLAY_NAMES
+
+    rows = [[DISPLAY_NAMES.get(name, name), "192", *values] for name, values in PAPER_TABLE1_BOTTOM.items()]
+    return Table(name="table1_bottom_paper", title="Paper's Table 1 (bottom), as reported (reference values)",
+                 columns=["Controller", "N", "Task", "Safe", "Viol."], rows=rows)
+
+
+# ---------------------------------------------------------------------------------------------------- run
+
+
+def run_sweep(settings: ControllerSettings, sweep: Sweep, *, progress: bool = True):
+    """(sweep result, per-chunk seconds of the chunks this run computed)."""
+    chunk_seconds: list[float] = []
+    result = sweep.run(chunk_function(settings, chunk_seconds), note=git_revision(), progress=progress,
+                       description="Table 1 bottom")
+    return result, chunk_seconds
+
+
+def timing_summary(settings: ControllerSettings, result, chunk_seconds, total_s: float) -> dict:
+    computed_rollouts = result.computed_chunks * settings.chunk
+    summary = {"total_s": round(total_s, 3), "compute_s": round(result.compute_s, 3),
+               "chunks": result.loaded_chunks + result.computed_chunks, "loaded_chunks": result.loaded_chunks,
+               "computed_chunks": result.computed_chunks, "chunk_s": [round(s, 3) for s in chunk_seconds],
+               "rollouts_per_chunk": settings.chunk, "device": device_description()}
+    if len(chunk_seconds) >= 2:
+        # The first call compiles; the others run the same compiled shape, so the difference is the compile.
+        steady = float(np.median(chunk_seconds[1:]))
+        summary["compile_s_estimate"] = round(max(0.0, chunk_seconds[0] - steady), 3)
+        summary["steady_rollouts_per_s"] = round(settings.chunk / steady, 2) if steady > 0 else None
+    elif computed_rollouts:
+        summary["compile_s_estimate"] = None  # one chunk: compile and run are not separable here
+    return summary
+
+
+def run(settings: ControllerSettings, out_dir: Path, *, sweep: Sweep | None = None, fresh: bool = False,
+        progress: bool = True) -> Table:
+    """Run (or resume) the sweep, print and write the table; `timing.json` goes into the sweep folder."""
+    out_dir = Path(out_dir)
+    own = sweep is None
+    sweep = open_controller_sweep(settings, out_dir, fresh=fresh) if own else sweep
+    try:
+        print(f"Table 1 (bottom): {len(settings.controllers)} controllers x {settings.trials} matched trials, "
+              f"seed {settings.seed}, {sweep.num_chunks} chunks of {settings.chunk} rollouts ({sweep.folder})")
+        started = time.perf_counter()
+        result, chunk_seconds = run_sweep(settings, sweep, progress=progress)
+        total_s = time.perf_counter() - started
+        table = controller_table(settings, result.outcomes, result.notes)
+        paths = write_table(table, out_dir)
+        timing = timing_summary(settings, result, chunk_seconds, total_s)
+        (sweep.folder / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
+    finally:
+        if own:
+            sweep.close()
+    print()
+    print(table.markdown())
+    print(paper_table().markdown())
+    compile_note = (f", about {timing['compile_s_estimate']:.1f} s of it compiling"
+                    if timing.get("compile_s_estimate") is not None else "")
+    print(f"time: {total_s:.1f} s ({result.computed_chunks} chunks computed, {result.loaded_chunks} loaded"
+          f"{compile_note}); timing in {sweep.folder / 'timing.json'}")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return table
