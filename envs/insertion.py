@@ -219,12 +219,13 @@ class Command(NamedTuple):
 
 class Outcome(NamedTuple):
     success: jax.Array
-    safety_success: jax.Array  # no stop, no hard threshold event, no passivity violation
+    safety_success: jax.Array  # no stop, no hard threshold event, no part overload, no passivity violation
     failure: jax.Array  # int32 Failure
     depth: jax.Array
     lateral_error: jax.Array
     peak_lateral_force: jax.Array
     peak_torque: jax.Array
+    part_overload: jax.Array  # bool: the peak lateral force passed the part's own admissible force (its material)
     governor_events: jax.Array
     hard_events: jax.Array
     passivity_violations: jax.Array  # applied samples breaking Eq. 3 or the parameter box (the paper's Viol.)
@@ -526,14 +527,17 @@ class InsertionEnv:
 
     # ------------------------------------------------------------------------------------------ results
 
-    @staticmethod
-    def outcome(state: EnvState) -> Outcome:
+    def outcome(self, state: EnvState) -> Outcome:
+        """The trial's verdict. The part's admissible lateral force (`MATERIALS[...].force_limit_n`) is a
+        termination threshold of that part: passing it is a safety failure, as the governor's hard one is."""
         m = state.metrics
         failure = jnp.where(m.done, m.failure, jnp.int32(Failure.TIMEOUT))
+        overload = m.peak_lateral_force > self._force_limits[state.params.material]
         return Outcome(success=m.done & (failure == Failure.NONE),
-                       safety_success=(failure != Failure.SAFETY_STOP) & (m.hard_events == 0) & (m.violations == 0),
+                       safety_success=((failure != Failure.SAFETY_STOP) & (m.hard_events == 0) & ~overload
+                                       & (m.violations == 0)),
                        failure=failure, depth=m.depth, lateral_error=m.lateral_error,
-                       peak_lateral_force=m.peak_lateral_force, peak_torque=m.peak_torque,
+                       peak_lateral_force=m.peak_lateral_force, peak_torque=m.peak_torque, part_overload=overload,
                        governor_events=m.events, hard_events=m.hard_events, passivity_violations=m.violations,
                        contract_violations=m.contract_violations,
                        time_to_insert_s=m.insert_time_s, steps=m.steps)

@@ -104,9 +104,11 @@ def nominal_task(scene: SceneConfig, *, clearance_m: float = 0.0004, chamfer_m: 
 
 def sample_task(key, scene: SceneConfig, difficulty: str = "easy", *, clearance_m=(0.0003, 0.0006),
                 chamfer_m=(0.0004, 0.0008), bias_n: float = 0.2, shuffle_layout: bool = True,
-                dtype=jnp.float32) -> TaskParams:
+                random_material: bool = False, dtype=jnp.float32) -> TaskParams:
     """One random instance (vmap over keys for a batch). Clearance and chamfer are uniform in their ranges;
-    with several ports the target and the colours are shuffled so geometry alone cannot tell the target."""
+    with several ports the target and the colours are shuffled so geometry alone cannot tell the target.
+    `random_material` draws the part's material uniformly from `MATERIALS` (else rigid plastic); it uses its
+    own stream, so the other draws do not change with it."""
     if difficulty not in DIFFICULTIES:
         raise ValueError(f"difficulty must be one of {sorted(DIFFICULTIES)}, got {difficulty!r}")
     level = DIFFICULTIES[difficulty]
@@ -123,13 +125,15 @@ def sample_task(key, scene: SceneConfig, difficulty: str = "easy", *, clearance_
     belief = jnp.concatenate([u(keys[4], (P, 2), -level.belief_m, level.belief_m), jnp.zeros((P, 1), dtype)], axis=1)
     colours = jnp.asarray(np.asarray(PORT_COLOURS[:P]), dtype)
     target = jnp.int32(0)
+    material = (jax.random.randint(jax.random.fold_in(key, 9), (), 0, len(MATERIALS)).astype(jnp.int32)
+                if random_material else jnp.int32(0))
     if shuffle_layout and P > 1:
         colours = colours[jax.random.permutation(keys[5], P)]
         target = jax.random.randint(keys[6], (), 0, P).astype(jnp.int32)
     return TaskParams(
         hole_half=jnp.stack([half, half], axis=1), hole_depth=jnp.full((P,), 0.008, dtype),
         chamfer=u(keys[7], (P,), *chamfer_m), port_pos=jnp.asarray(scene.default_port_positions(), dtype),
-        port_rgba=colours, material=jnp.int32(0), target_port=target, context_id=jnp.int32(0),
+        port_rgba=colours, material=material, target_port=target, context_id=jnp.int32(0),
         insertion_depth=jnp.asarray(INSERTION_DEPTH_M, dtype), start_offset=start, belief_error=belief,
         sensor_bias=u(keys[8], (6,), -bias_n, bias_n) * jnp.asarray([1, 1, 1, 0.01, 0.01, 0.01], dtype),
         shift_time_s=jnp.asarray(jnp.inf, dtype), shift=jnp.zeros(3, dtype))
