@@ -315,27 +315,46 @@ def paper_table() -> Table:
 # ---------------------------------------------------------------------------------------------------- run
 
 
+class CompileClock:
+    """Sums JAX's own compile-phase durations (tracing, lowering, XLA compile) while it is entered."""
+
+    PREFIX = "/jax/core/compile/"
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    def _listen(self, event: str, duration: float, **_):
+        if event.startswith(self.PREFIX):
+            self.seconds += duration
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self._listen)
+
+
 def run_sweep(settings: ControllerSettings, sweep: Sweep, *, progress: bool = True):
-    """(sweep result, per-chunk seconds of the chunks this run computed)."""
+    """(sweep result, per-chunk seconds of the chunks this run computed, seconds spent compiling)."""
     chunk_seconds: list[float] = []
-    result = sweep.run(chunk_function(settings, chunk_seconds), note=git_revision(), progress=progress,
-                       description="Table 1 bottom")
-    return result, chunk_seconds
+    with CompileClock() as clock:
+        result = sweep.run(chunk_function(settings, chunk_seconds), note=git_revision(), progress=progress,
+                           description="Table 1 bottom")
+    return result, chunk_seconds, clock.seconds
 
 
-def timing_summary(settings: ControllerSettings, result, chunk_seconds, total_s: float) -> dict:
-    computed_rollouts = result.computed_chunks * settings.chunk
-    summary = {"total_s": round(total_s, 3), "compute_s": round(result.compute_s, 3),
-               "chunks": result.loaded_chunks + result.computed_chunks, "loaded_chunks": result.loaded_chunks,
-               "computed_chunks": result.computed_chunks, "chunk_s": [round(s, 3) for s in chunk_seconds],
-               "rollouts_per_chunk": settings.chunk, "device": device_description()}
-    if len(chunk_seconds) >= 2:
-        # The first call compiles; the others run the same compiled shape, so the difference is the compile.
-        steady = float(np.median(chunk_seconds[1:]))
-        summary["compile_s_estimate"] = round(max(0.0, chunk_seconds[0] - steady), 3)
-        summary["steady_rollouts_per_s"] = round(settings.chunk / steady, 2) if steady > 0 else None
-    elif computed_rollouts:
-        summary["compile_s_estimate"] = None  # one chunk: compile and run are not separable here
+def timing_summary(settings: ControllerSettings, result, chunk_seconds, compile_s: float, total_s: float) -> dict:
+    summary = {"total_s": round(total_s, 3), "compile_s": round(compile_s, 3),
+               "compile_share": round(compile_s / total_s, 3) if total_s > 0 else None,
+               "compute_s": round(result.compute_s, 3), "chunks": result.loaded_chunks + result.computed_chunks,
+               "loaded_chunks": result.loaded_chunks, "computed_chunks": result.computed_chunks,
+               "chunk_s": [round(s, 3) for s in chunk_seconds], "rollouts_per_chunk": settings.chunk,
+               "trials_per_controller": settings.trials, "controllers": len(settings.controllers),
+               "device": device_description()}
+    run_s = result.compute_s - compile_s
+    if result.computed_chunks and run_s > 0:
+        summary["rollouts_per_s_after_compile"] = round(result.computed_chunks * settings.chunk / run_s, 2)
     return summary
 
 
@@ -349,11 +368,11 @@ def run(settings: ControllerSettings, out_dir: Path, *, sweep: Sweep | None = No
         print(f"Table 1 (bottom): {len(settings.controllers)} controllers x {settings.trials} matched trials, "
               f"seed {settings.seed}, {sweep.num_chunks} chunks of {settings.chunk} rollouts ({sweep.folder})")
         started = time.perf_counter()
-        result, chunk_seconds = run_sweep(settings, sweep, progress=progress)
+        result, chunk_seconds, compile_s = run_sweep(settings, sweep, progress=progress)
         total_s = time.perf_counter() - started
         table = controller_table(settings, result.outcomes, result.notes)
         paths = write_table(table, out_dir)
-        timing = timing_summary(settings, result, chunk_seconds, total_s)
+        timing = timing_summary(settings, result, chunk_seconds, compile_s, total_s)
         (sweep.folder / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
     finally:
         if own:
@@ -361,9 +380,7 @@ def run(settings: ControllerSettings, out_dir: Path, *, sweep: Sweep | None = No
     print()
     print(table.markdown())
     print(paper_table().markdown())
-    compile_note = (f", about {timing['compile_s_estimate']:.1f} s of it compiling"
-                    if timing.get("compile_s_estimate") is not None else "")
-    print(f"time: {total_s:.1f} s ({result.computed_chunks} chunks computed, {result.loaded_chunks} loaded"
-          f"{compile_note}); timing in {sweep.folder / 'timing.json'}")
+    print(f"time: {total_s:.1f} s, {compile_s:.1f} s of it compiling; chunks computed {result.computed_chunks}, "
+          f"loaded {result.loaded_chunks}; timing in {sweep.folder / 'timing.json'}")
     print("wrote " + ", ".join(str(p) for p in paths))
     return table

@@ -86,6 +86,7 @@ def test_paco_run_table1_prints_and_writes_both_halves_with_the_bottoms_shape(sm
     assert "# utc" not in provenance and "# command" not in provenance  # no wall clock in the table files
     timing = json.loads((out / "table1_bottom" / "timing.json").read_text())
     assert timing["computed_chunks"] == 3 and timing["loaded_chunks"] == 0 and len(timing["chunk_s"]) == 3
+    assert 0 <= timing["compile_s"] <= timing["total_s"] and timing["compile_share"] is not None
 
 
 def test_paco_has_zero_passivity_and_zero_contract_violations_under_the_full_shield(smoke):
