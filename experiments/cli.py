@@ -219,7 +219,10 @@ def view_trial(parser, args) -> int:
     summary = record_trial(out, trial.env, trial.params, trial.records, trial.outcome,
                            options=RecordingOptions(camera=not args.no_camera))
     outcome = jax.tree.map(lambda a: a.item(), trial.outcome)
-    print(f"trial {located.controller}:{located.instance} ({located.folder}): success={outcome.success} "
+    from experiments.controllers import difficulty_of
+
+    print(f"trial {located.controller}:{located.instance} ({difficulty_of(located.instance)} instance, "
+          f"{located.folder}): success={outcome.success} "
           f"safe={outcome.safety_success} failure={Failure(outcome.failure).name} depth={outcome.depth * 1e3:.2f} mm "
           f"peak lateral F={outcome.peak_lateral_force:.2f} N passivity viol.={outcome.passivity_violations} "
           f"contract viol.={outcome.contract_violations} samples={summary.num_samples}")

@@ -366,7 +366,8 @@ def run(settings: ControllerSettings, out_dir: Path, *, sweep: Sweep | None = No
     sweep = open_controller_sweep(settings, out_dir, fresh=fresh) if own else sweep
     try:
         print(f"Table 1 (bottom): {len(settings.controllers)} controllers x {settings.trials} matched trials, "
-              f"seed {settings.seed}, {sweep.num_chunks} chunks of {settings.chunk} rollouts ({sweep.folder})")
+              f"seed {settings.seed}, {sweep.num_chunks} chunk{'s' * (sweep.num_chunks != 1)} of {settings.chunk} rollouts "
+              f"({sweep.folder})")
         started = time.perf_counter()
         result, chunk_seconds, compile_s = run_sweep(settings, sweep, progress=progress)
         total_s = time.perf_counter() - started
