@@ -305,7 +305,8 @@ class InsertionEnv:
         self.config = config
         self.mj_model = compile_scene(config.scene)
         self.index = SceneIndex.of(self.mj_model, config.scene)
-        self.base_model = mjx.put_model(self.mj_model)
+        # This process's own first device: MJX's default (jax.devices()[0]) belongs to process 0 on a multi-host run.
+        self.base_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.dtype = self.base_model.geom_size.dtype
         mass = float(self.mj_model.body_subtreemass[self.index.connector_body])
         self.connector_mass_kg = mass

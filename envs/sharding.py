@@ -10,7 +10,8 @@ The same code runs on one device (a mesh of one) and on many; every instance is 
 partitions the vmapped rollout along the batch axis with no communication, and the per-trial outcomes do
 not depend on the device count (tests check this on 8 CPU devices with
 `XLA_FLAGS=--xla_force_host_platform_device_count=8`). On several hosts, call
-`maybe_initialize_distributed()` first; `jax.devices()` then spans every process.
+`maybe_initialize_distributed()` first; `jax.devices()` then spans every process, each process places the rows
+of its own devices and every process gets all the results back (tests run two CPU processes).
 """
 
 from __future__ import annotations
@@ -27,14 +28,33 @@ from envs.insertion import InsertionEnv, ProposalSource
 BATCH_AXIS = "batch"
 
 
-def maybe_initialize_distributed() -> bool:
-    """Call `jax.distributed.initialize()` when a multi-process launch set the standard variables."""
-    keys = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")
-    if not any(os.environ.get(k) for k in keys):
+def maybe_initialize_distributed(environ=None) -> bool:
+    """Join a multi-process run when the launcher said so; False (and nothing done) for a single process.
+
+    Either `JAX_COORDINATOR_ADDRESS` (host:port of process 0) with `JAX_NUM_PROCESSES` and `JAX_PROCESS_ID`,
+    set by hand or by any launcher, or a SLURM / Open MPI launch of more than one task, which JAX detects
+    itself. On CPU the processes exchange results through gloo.
+    """
+    env = os.environ if environ is None else environ
+    kwargs = {}
+    if env.get("JAX_COORDINATOR_ADDRESS"):
+        count, index = env.get("JAX_NUM_PROCESSES"), env.get("JAX_PROCESS_ID")
+        if (count is None) != (index is None):
+            raise ValueError("JAX_NUM_PROCESSES and JAX_PROCESS_ID must be set together with JAX_COORDINATOR_ADDRESS")
+        if count is not None:
+            try:
+                kwargs = dict(coordinator_address=env["JAX_COORDINATOR_ADDRESS"], num_processes=int(count),
+                              process_id=int(index))
+            except ValueError:
+                raise ValueError(f"JAX_NUM_PROCESSES and JAX_PROCESS_ID must be integers, got {count!r}, {index!r}") from None
+            if not 0 <= kwargs["process_id"] < kwargs["num_processes"]:
+                raise ValueError(f"JAX_PROCESS_ID must be in [0, JAX_NUM_PROCESSES = {count}), got {index}")
+            if kwargs["num_processes"] == 1:
+                return False
+    elif not any(int(env.get(k, "1") or "1") > 1 for k in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")):
         return False
-    if os.environ.get("SLURM_NTASKS") == "1" or os.environ.get("OMPI_COMM_WORLD_SIZE") == "1":
-        return False
-    jax.distributed.initialize()
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**kwargs)
     return True
 
 

@@ -124,6 +124,12 @@ def _apply_device(device: str):
         os.environ["JAX_PLATFORMS"] = "cpu"
     import jax  # after JAX_PLATFORMS is set
 
+    from envs.sharding import maybe_initialize_distributed
+
+    try:  # a multi-host launch (README: "On a cluster") joins here, before any device is touched
+        maybe_initialize_distributed()
+    except ValueError as error:
+        raise UsageError(str(error)) from None
     if device == "gpu" and jax.default_backend() == "cpu":
         raise UsageError("--device gpu, but JAX sees no accelerator (install paco-jax[gpu])")
     return jax
@@ -156,6 +162,9 @@ def run_tables(parser, args) -> int:
             raise UsageError(f"--full runs {PAPER_CONTROLLER_TRIALS} trials per controller; leave out --trials")
         _check_writable(args.out)
         jax = _apply_device(args.device)
+        if jax.process_index() > 0:  # every process gets every result; only process 0 writes the shared folder
+            args.out = args.out / f"process-{jax.process_index()}"
+            _check_writable(args.out)
     except UsageError as error:
         return _fail(parser, error)
     if args.dtype == "float64":

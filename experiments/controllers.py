@@ -5,7 +5,9 @@ Owns `ControllerSettings`, the matched-trial scheme (`trial_tasks`, `trial_keys`
 
 Matched trials: instance i (0..trials-1) has the same `TaskParams` and the same rollout key for every
 controller. Difficulties cycle easy, medium, hard (instance i is `DIFFICULTY_ORDER[i % 3]`; 192 trials are
-64 of each); the instances of one difficulty are `envs.tasks.sample_tasks(fold_in(task key, d), count)` and
+64 of each); the part's material is drawn uniformly (rigid plastic, metal, soft rubber: friction, contact
+softness and the part's own force limit differ); the instances of one difficulty are
+`envs.tasks.sample_tasks(fold_in(task key, d), count, random_material=True)` and
 the rollout key of instance i is `fold_in(rollout key, i)`, both from `jax.random.key(seed)`, so an instance
 does not depend on how the sweep is chunked. Every controller runs in one compiled batch rollout: the
 switch source `proposals.switch_source(controllers)` with a per-trial state that picks the controller.
@@ -40,7 +42,7 @@ from experiments.tables import Table, device_description, git_revision, provenan
 SWEEP_NAME = "table1_bottom"
 TABLE_NAME = "table1_bottom"
 DIFFICULTY_ORDER = ("easy", "medium", "hard")
-TRIAL_SCHEME = 1  # bump when the instance/key derivation changes: old sweeps then refuse to resume
+TRIAL_SCHEME = 2  # bump when the instance/key derivation changes: old sweeps then refuse to resume
 MAX_TRIALS = 10**6
 MAX_CHUNK = 10**6
 REFERENCE = "paco"  # the paired comparison is against this controller
@@ -111,7 +113,8 @@ def trial_tasks(seed: int, trials: int, scene):
     task_root = jax.random.fold_in(jax.random.key(seed), 0)
     step = len(DIFFICULTY_ORDER)
     levels = [(level, jax.device_get(sample_tasks(jax.random.fold_in(task_root, level),
-                                                  len(range(level, trials, step)), scene, difficulty)))
+                                                  len(range(level, trials, step)), scene, difficulty,
+                                                  random_material=True)))
               for level, difficulty in enumerate(DIFFICULTY_ORDER) if level < trials]
     leaves = [jax.tree.leaves(batch) for _, batch in levels]
     interleaved = []
@@ -252,7 +255,15 @@ def controller_row(name: str, outcome: dict, reference: dict | None) -> list[str
             rate_with_interval(int(np.sum(outcome["contract_violations"] > 0)), n),
             f"{np.mean(outcome['time_to_insert_s'][inserted]):.2f}" if inserted.any() else "-",
             f"{np.mean(outcome['peak_lateral_force']):.2f}",
-            paired, " / ".join(paper) if paper else "-", _failures(outcome["failure"])]
+            paired, " / ".join(paper) if paper else "-", _failures(outcome["failure"]) + _unsafe(outcome)]
+
+
+def _unsafe(outcome: dict) -> str:
+    """Why trials were unsafe beyond a stop: hard force/torque events and part overloads (the part's limit)."""
+    hard = int(np.sum(np.asarray(outcome["hard_events"]) > 0))
+    overload = int(np.sum(outcome["part_overload"]))
+    parts = [f"hard event {hard}"] * (hard > 0) + [f"part overload {overload}"] * (overload > 0)
+    return f"; unsafe: {', '.join(parts)}" if parts else ""
 
 
 def git_note(notes) -> str:
@@ -283,10 +294,10 @@ def controller_table(settings: ControllerSettings, outcomes: dict, notes) -> Tab
     per_difficulty = ", ".join(f"{len(range(level, settings.trials, 3))} {name}"
                                for level, name in enumerate(DIFFICULTY_ORDER))
     notes_text = [
-        (f"Matched trials: the same {settings.trials} instances ({per_difficulty}) and rollout keys for every "
-         f"controller, seed {settings.seed}."),
+        (f"Matched trials: the same {settings.trials} instances ({per_difficulty}; materials drawn uniformly from "
+         f"rigid plastic, metal and soft rubber) and rollout keys for every controller, seed {settings.seed}."),
         ("Task: inserted 4.5 mm, lateral error <= 0.5 mm, no safety stop. Safe: no safety stop, no hard threshold "
-         "event, no passivity violation. Viol.: trials with a sample breaking the Eq. 3 margin or the parameter "
+         "event, no lateral force above the part's own limit (15 / 25 / 8 N), no passivity violation. Viol.: trials with a sample breaking the Eq. 3 margin or the parameter "
          "box. Contract: trials breaking any part of the Theorem 1 check (boxes, margin, tank bounds, Eq. 7 "
          "storage, Eq. 6 residual). Rates with Wilson 95% intervals."),
         "Time to insert: mean over successes. Peak lateral F: mean over trials of the peak |(Fx, Fy)|.",
