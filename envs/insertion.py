@@ -262,18 +262,24 @@ def _cross(a, b):
     return jnp.cross(a, b)
 
 
-def _margin_violation(config: ShieldConfig, trace: Trace, tolerance):
-    """An applied sample breaking the paper's Viol. criterion: the Eq. 3 margin or the parameter box."""
+def _box_and_margin_ok(config: ShieldConfig, trace: Trace, tolerance):
+    """The applied schedule lies in the parameter box and keeps the Eq. 3 margin."""
     theta = trace.theta
     lo = lambda v: jnp.asarray(v, theta.mass.dtype)  # noqa: E731
-    box_ok = (jnp.all(theta.mass >= lo(config.mass_min) - tolerance) & jnp.all(theta.mass <= lo(config.mass_max) + tolerance)
-              & jnp.all(theta.damping >= lo(config.damping_min) - tolerance)
-              & jnp.all(theta.damping <= lo(config.damping_max) + tolerance)
-              & jnp.all(theta.stiffness >= lo(config.stiffness_min) - tolerance)
-              & jnp.all(theta.stiffness <= lo(config.stiffness_max) + tolerance))
-    margin_ok = trace.margin_min >= 2 * config.d_margin - 1e-3
-    applied = ~trace.terminated & trace.dt_ok
-    return applied & ~(box_ok & margin_ok)
+    inside = lambda values, low, high: jnp.all(values >= lo(low) - tolerance) & jnp.all(values <= lo(high) + tolerance)  # noqa: E731
+    box_ok = (inside(theta.mass, config.mass_min, config.mass_max)
+              & inside(theta.damping, config.damping_min, config.damping_max)
+              & inside(theta.stiffness, config.stiffness_min, config.stiffness_max))
+    return box_ok & (trace.margin_min >= 2 * config.d_margin - 1e-3)
+
+
+def _applied(trace: Trace):
+    return ~trace.terminated & trace.dt_ok
+
+
+def _margin_violation(config: ShieldConfig, trace: Trace, tolerance):
+    """An applied sample breaking the paper's Viol. criterion: the Eq. 3 margin or the parameter box."""
+    return _applied(trace) & ~_box_and_margin_ok(config, trace, tolerance)
 
 
 def _violation(config: ShieldConfig, trace: Trace, port_residual, tolerance):
@@ -283,19 +289,10 @@ def _violation(config: ShieldConfig, trace: Trace, port_residual, tolerance):
     used; the shield's `trace.residual` pairs the new wrench sample with the previous interval, which a
     changing contact force makes positive by a measurement artefact, not by any energy the port injects.
     """
-    theta = trace.theta
-    lo = lambda v: jnp.asarray(v, theta.mass.dtype)  # noqa: E731
-    box_ok = (jnp.all(theta.mass >= lo(config.mass_min) - tolerance) & jnp.all(theta.mass <= lo(config.mass_max) + tolerance)
-              & jnp.all(theta.damping >= lo(config.damping_min) - tolerance)
-              & jnp.all(theta.damping <= lo(config.damping_max) + tolerance)
-              & jnp.all(theta.stiffness >= lo(config.stiffness_min) - tolerance)
-              & jnp.all(theta.stiffness <= lo(config.stiffness_max) + tolerance))
-    margin_ok = trace.margin_min >= 2 * config.d_margin - 1e-3
     tank_ok = (trace.tank_energy >= config.tank_min - 1e-4) & (trace.tank_energy <= config.tank_max + 1e-4)
     storage_ok = trace.storage_slack >= -1e-4 * (1 + jnp.abs(trace.damping_credit))
     residual_ok = port_residual <= 1e-6
-    applied = ~trace.terminated & trace.dt_ok
-    return applied & ~(box_ok & margin_ok & tank_ok & storage_ok & residual_ok)
+    return _applied(trace) & ~(_box_and_margin_ok(config, trace, tolerance) & tank_ok & storage_ok & residual_ok)
 
 
 class InsertionEnv:

@@ -26,22 +26,15 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from paco_jax.config import CandidateKind, GateReason, GovernorMode, ShieldConfig
-from paco_jax.shield import (_const, _schedule_finite, _where_schedule, clip_to_box, damping_credit, governor_step,
-                             margin, state_valid, storage)
+from paco_jax.shield import (_schedule_finite, _where_schedule, checked_sample, clip_to_box, damping_credit,
+                             governor_step, margin, storage)
 from paco_jax.types import ShieldInput, ShieldState, Trace
 
 
 def direct_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput, tank_energy=jnp.nan):
     """One control sample without the shield (see the module docstring). Returns `(state, trace)`."""
     dtype = state.tank_energy.dtype
-    c = lambda v: _const(v, dtype)  # noqa: E731
-    time_s = jnp.asarray(inputs.time_s, dtype)
-    dt_raw = jnp.asarray(inputs.dt_s, dtype)
-    dt_ok = jnp.isfinite(dt_raw) & (dt_raw > 0) & (dt_raw <= c(config.stale_command_s)) & jnp.isfinite(time_s)
-    dt_s = jnp.where(dt_ok, dt_raw, c(config.dt_s))
-    state_ok = state_valid(config, inputs.position, inputs.velocity, inputs.state_stamp_s, time_s)
-    position = jnp.where(state_ok, inputs.position, 0)
-    velocity = jnp.where(state_ok, inputs.velocity, 0)
+    time_s, dt_ok, dt_s, state_ok, position, velocity = checked_sample(config, inputs, dtype)
     theta_prev = state.theta
 
     governed = governor_step(config, state.governor, inputs.wrench, inputs.wrench_stamp_s, state_ok, dt_ok,

@@ -396,6 +396,19 @@ def fixed_parameter_residual(theta_prev: Schedule, prev_position, prev_velocity,
             - dt_s * jnp.sum(wrench * velocity) + damping_credit(theta_prev, velocity, dt_s))
 
 
+def checked_sample(config: ShieldConfig, inputs: ShieldInput, dtype):
+    """The sample's clock, dt and port state as a runtime may use them: `(time_s, dt_ok, dt_s, state_ok,
+    position, velocity)`; an invalid dt is replaced by the nominal period, an invalid state by zeros."""
+    time_s = jnp.asarray(inputs.time_s, dtype)
+    dt_raw = jnp.asarray(inputs.dt_s, dtype)
+    dt_ok = (jnp.isfinite(dt_raw) & (dt_raw > 0) & (dt_raw <= _const(config.stale_command_s, dtype))
+             & jnp.isfinite(time_s))
+    dt_s = jnp.where(dt_ok, dt_raw, _const(config.dt_s, dtype))
+    state_ok = state_valid(config, inputs.position, inputs.velocity, inputs.state_stamp_s, time_s)
+    return (time_s, dt_ok, dt_s, state_ok, jnp.where(state_ok, inputs.position, 0),
+            jnp.where(state_ok, inputs.velocity, 0))
+
+
 def shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput):
     """One control sample: gate -> governor/recovery -> project -> tank. Returns `(state, trace)`.
 
@@ -405,13 +418,7 @@ def shield_step(config: ShieldConfig, state: ShieldState, inputs: ShieldInput):
     """
     dtype = state.tank_energy.dtype
     c = lambda v: _const(v, dtype)  # noqa: E731
-    time_s = jnp.asarray(inputs.time_s, dtype)
-    dt_raw = jnp.asarray(inputs.dt_s, dtype)
-    dt_ok = jnp.isfinite(dt_raw) & (dt_raw > 0) & (dt_raw <= c(config.stale_command_s)) & jnp.isfinite(time_s)
-    dt_s = jnp.where(dt_ok, dt_raw, c(config.dt_s))
-    state_ok = state_valid(config, inputs.position, inputs.velocity, inputs.state_stamp_s, time_s)
-    position = jnp.where(state_ok, inputs.position, 0)
-    velocity = jnp.where(state_ok, inputs.velocity, 0)
+    time_s, dt_ok, dt_s, state_ok, position, velocity = checked_sample(config, inputs, dtype)
     theta_prev = state.theta
 
     # Alg. 1: gate, then the governor, then the candidate.
