@@ -23,6 +23,7 @@ JAX is imported only after `--device` is applied.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import sys
 import tempfile
@@ -206,6 +207,8 @@ def view_trial(parser, args) -> int:
     from experiments import view_trial as viewing
 
     try:
+        if importlib.util.find_spec("rerun") is None:
+            raise UsageError("paco view writes a rerun recording and needs rerun-sdk: pip install -e '.[viz]'")
         located = viewing.locate_sweep_trial(args.sweep, args.trial)
         out = args.out or located.folder / f"trial-{located.controller}-{located.instance}.rrd"
         if out.suffix != ".rrd":

@@ -81,3 +81,12 @@ def test_a_sweep_made_with_other_settings_than_this_code_builds_is_refused(sweep
 def test_a_bad_output_path_is_refused(out, message, sweep_folder, tmp_path, capsys):
     error = fails(["view", "--trial", "paco:0", "--sweep", str(sweep_folder), "--out", str(tmp_path / out)], capsys)
     assert message in error
+
+
+def test_without_rerun_sdk_view_says_which_extra_to_install(sweep_folder, monkeypatch, capsys):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
+    error = fails(["view", "--trial", "paco:0", "--sweep", str(sweep_folder), "--no-open"], capsys)
+    assert "needs rerun-sdk: pip install -e '.[viz]'" in error
