@@ -30,7 +30,7 @@ from envs.insertion import Observation, ProposalSource, Route, make_command
 from envs.nominal import next_stage, proposal_from
 from hardware.sources import (ENERGY_TANK_DAMPING_RATIO, ENERGY_TANK_FORCE_SCALE_N, ENERGY_TANK_FREE_STIFFNESS,
                               ENERGY_TANK_MASS)
-from paco_jax.config import ShieldConfig
+from paco_jax.config import DEFAULT_CONFIG, ShieldConfig
 from paco_jax.shield import _schedule_finite, _where_schedule, clip_to_box, storage
 from paco_jax.types import Schedule
 
@@ -68,7 +68,7 @@ def energy_tank_update(config: ShieldConfig, theta_prev: Schedule, tank_energy, 
     return TankUpdate(theta, energy, fraction, fraction * cost, credit)
 
 
-def energy_tank_source(config: ShieldConfig = ShieldConfig()) -> ProposalSource:
+def energy_tank_source(config: ShieldConfig = DEFAULT_CONFIG) -> ProposalSource:
     """The tank controller; its state is the tank level (J)."""
 
     def init(params):

@@ -10,7 +10,6 @@ import pytest
 
 from envs.insertion import Command, Observation, Route
 from hardware.loop import EnergyTankSupervisor
-from hardware.shield_np import shield_init as np_shield_init
 from hardware.sources import (LockstepClient, SourceObservation, energy_tank_init, energy_tank_service,
                               energy_tank_step, nonsemantic_service, paco_service)
 from paco_jax.config import GovernorMode, ShieldConfig
@@ -171,9 +170,7 @@ def test_direct_runtime_with_the_jax_tank_matches_the_robot_energy_tank_supervis
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         update = energy_tank_update(CONFIG, jax_state.theta, tank, energy_tank_desired(f(wrench), jnp.float32),
                                     f(position), f(velocity), f(0.004))
-        proposal = jax.tree.map(lambda v: jnp.asarray(v), proposal_np)._replace(
-            theta=update.theta, issued_s=f(t), received_s=f(t))
-        proposal = proposal._replace(theta=Schedule(*(f(v) for v in update.theta)))
+        proposal = jax.tree.map(jnp.asarray, proposal_np)._replace(theta=update.theta, issued_s=f(t), received_s=f(t))
         inputs = ShieldInput(proposal=proposal, wrench=f(wrench), wrench_stamp_s=f(t), position=f(position),
                              velocity=f(velocity), state_stamp_s=f(t), time_s=f(t), dt_s=f(0.004),
                              context_id=jnp.int32(0), num_bindings=jnp.int32(1))
