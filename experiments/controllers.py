@@ -1,6 +1,6 @@
 """Table 1 (bottom): the classical controllers, the nonsemantic shield and the oracle script on the same trials.
 
-Owns `ControllerSettings`, the matched-trial scheme (`trial_tasks`, `trial_keys`, `item_of`), the sweep
+Owns `ControllerSettings`, the matched-trial scheme (`trial_instances`, `trial_tasks`, `trial_keys`, `item_of`), the sweep
 (`controller_manifest`, `open_controller_sweep`, `run_sweep`), the table (`controller_table`) and `run`.
 
 Matched trials: instance i (0..trials-1) has the same `TaskParams` and the same rollout key for every
@@ -122,10 +122,15 @@ def difficulty_of(instance: int) -> str:
     return DIFFICULTY_ORDER[(instance // len(language.FAMILIES)) % len(DIFFICULTY_ORDER)]
 
 
+def trial_instances(seed: int, trials: int, scene) -> list:
+    """The `FamilyInstance` of every matched trial, in instance order."""
+    return [sample_instance(instance_rng(seed, i, TASK_PURPOSE), family_of(i), difficulty_of(i), scene=scene)
+            for i in range(trials)]
+
+
 def trial_tasks(seed: int, trials: int, scene):
     """`TaskParams` of every instance (leading axis `trials`), as numpy arrays."""
-    tasks = [sample_instance(instance_rng(seed, i, TASK_PURPOSE), family_of(i), difficulty_of(i), scene=scene)
-             for i in range(trials)]
+    tasks = trial_instances(seed, trials, scene)
     # the instruction's frozen sentence embedding, as the learned proposal model was trained with it
     return with_embeddings(stack_instances(tasks), [task.text for task in tasks], checkpoint_embedder())
 

@@ -118,7 +118,7 @@ from proposals import SwitchSettings, make_source, source_names, switch_source
 from proposals.counterfactual import CounterfactualSettings, ParseSettings, counterfactual_source, ideal_parse_source
 from proposals.force_scheduling import force_scheduling
 from proposals.random_proposal import random_source
-from proposals.sentence_embeddings import SentenceEmbeddings
+from proposals.sentence_embeddings import embed_through_cache, environment_cache
 
 SWEEP_NAME = "table2"
 TABLE_NAME = "table2"
@@ -456,18 +456,6 @@ def compiled_batch(env_config, live: str):
     return env, make_batch_rollout(env, switch_source(members, shield))
 
 
-def embed_through_cache(texts: list[str], cache: Path) -> np.ndarray:
-    """The frozen sentence embeddings of `texts` as the float16 cache `cache` holds them: texts it lacks are
-    encoded (the encoder loads only then) and added first, then every vector is read back from the cache, so a
-    run and its resumption (or a machine without the encoder, given the file) use the same vectors."""
-    encoder = SentenceEmbeddings.from_cache(cache) if cache.exists() else SentenceEmbeddings()
-    missing = [text for text in texts if text not in encoder]
-    if missing:
-        encoder.embed(missing)
-        encoder.save_cache(cache)
-    return SentenceEmbeddings.from_cache(cache).embed(texts)
-
-
 def batch_inputs(settings: Table2Settings, trials: list[ModeTrial], embeddings: dict | None):
     """(params, settings) of a batch of mode trials, as the compiled switch takes them."""
     params = stack_instances(trials)  # a ModeTrial has the `params` a FamilyInstance has
@@ -673,7 +661,7 @@ def run(settings: Table2Settings, out_dir: Path, *, sweep: Sweep | None = None, 
         started = time.perf_counter()
         chunk_seconds: list[float] = []
         plans = all_trials(settings)
-        cache = settings.embedding_cache or sweep.folder / "embeddings.npz"
+        cache = settings.embedding_cache or environment_cache() or sweep.folder / "embeddings.npz"
         with CompileClock() as clock:
             result = sweep.run(chunk_function(settings, plans, chunk_seconds, cache), note=git_revision(),
                                progress=progress, description="Table 2")

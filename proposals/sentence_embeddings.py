@@ -19,7 +19,12 @@ generate the run's instructions (deterministic from its seed), write them one pe
 `python -m proposals.sentence_embeddings build --texts texts.txt --out cache.npz` on a machine with the
 `learn` extra (31 texts/s measured on this project's shared 2-core VM at load average 12, after a model
 load of 17 s; Table 2's 1584 trials hold at most 1584 distinct texts, 1.2 MB in float16), and carry
-`cache.npz` with the run. A float16 cache reads back renormalised in float32, within 1e-3 of the live
+`cache.npz` with the run (`embed_through_cache`). Where a run builds its embeddings deep inside a table
+(Table 1's controllers, Table 2), the environment variable `PACO_EMBEDDING_CACHE=PATH` makes every minilm
+embedding of the process go through the cache file at PATH (`environment_cache`): where the encoder is
+installed, new texts are added to it; where it is not (the GPU machine), the file serves them and a text it
+lacks is named (`MissingEmbeddingsError`). `benchmarks/gpu_inputs.py` writes the file the GPU figures need.
+A float16 cache reads back renormalised in float32, within 1e-3 of the live
 encoder per component (cosine > 0.9999).
 
 What the frozen encoder tells apart (`python -m proposals.sentence_embeddings margins`, on the committed
@@ -56,6 +61,7 @@ import numpy as np
 from envs import language
 
 MODEL_NAME = "sentence-transformers/all-MiniLM-L6-v2"
+CACHE_ENVIRONMENT = "PACO_EMBEDDING_CACHE"
 DIMENSION = 384
 CACHE_FORMAT = 1
 PROBE_CACHE = Path(__file__).resolve().parent / "data" / "minilm_probe_cache.npz"
@@ -264,6 +270,34 @@ class SentenceEmbeddings:
 
 
 # ------------------------------------------------------------------------------------------------ diagnostics
+
+def embed_through_cache(texts: Sequence[str], cache: str | os.PathLike) -> np.ndarray:
+    """The frozen embeddings of `texts` as the float16 cache file `cache` holds them: texts it lacks are encoded
+    (the encoder loads only then) and added first, then every vector is read back from the file, so a run, its
+    resumption and a machine without the encoder (given the file) use the same vectors."""
+    cache = Path(cache)
+    encoder = SentenceEmbeddings(cache_path=cache) if cache.exists() else SentenceEmbeddings()
+    missing = list(dict.fromkeys(text for text in texts if text not in encoder))
+    if missing:
+        try:
+            encoder.embed(missing)
+        except ImportError as error:  # no encoder here: name what the file lacks
+            raise MissingEmbeddingsError(missing, [str(cache)] if cache.exists() else ()) from error
+        encoder.save_cache(cache)
+    return SentenceEmbeddings.from_cache(cache).embed(texts)
+
+
+def environment_cache() -> Path | None:
+    """The cache file `PACO_EMBEDDING_CACHE` names (None where unset or empty)."""
+    value = os.environ.get(CACHE_ENVIRONMENT, "").strip()
+    return Path(value) if value else None
+
+
+def process_embedder():
+    """texts -> (N, 384): through the `PACO_EMBEDDING_CACHE` file where it is set, else a fresh encoder."""
+    cache = environment_cache()
+    return SentenceEmbeddings().embed if cache is None else (lambda texts: embed_through_cache(texts, cache))
+
 
 def paraphrase_probe(attribute: str, *, split: str = "train", per_value: int = 24, seed: int = 2026):
     """(texts, labels): `per_value` instructions for each value of `attribute` ("colour", "shape",

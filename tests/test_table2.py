@@ -36,7 +36,7 @@ from paco_jax.types import Schedule, ShieldInput
 from proposals.counterfactual import (CounterfactualSettings, ParseSettings, counterfactual_source,
                                       ideal_parse_source, perturbed_observation)
 from proposals.random_proposal import random_source
-from proposals.sentence_embeddings import PROBE_CACHE, SentenceEmbeddings
+from proposals.sentence_embeddings import CACHE_ENVIRONMENT, PROBE_CACHE, MissingEmbeddingsError, SentenceEmbeddings
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = table2.Table2Settings(replicates=4, live="stand-in")
@@ -192,6 +192,34 @@ def test_instruction_embeddings_come_back_from_the_float16_cache_the_same_on_eve
     assert first.shape == (5, 384) and first.dtype == np.float32
     np.testing.assert_array_equal(first, again)
     np.testing.assert_allclose(np.linalg.norm(first, axis=1), 1, atol=1e-5)
+
+
+def test_a_cache_file_on_a_machine_without_the_encoder_names_the_texts_it_lacks_and_stays_as_it_was(
+        tmp_path, monkeypatch):
+    cache = tmp_path / "embeddings.npz"
+    cache.write_bytes(PROBE_CACHE.read_bytes())
+
+    def no_encoder(self):
+        raise ImportError("no sentence encoder here", name="sentence_transformers")
+
+    monkeypatch.setattr(SentenceEmbeddings, "_load_model", no_encoder)
+    cached = list(SentenceEmbeddings.from_cache(PROBE_CACHE).texts[:3])
+    absent = ["insert into the port nobody has ever described", "and another uncached text"]
+    with pytest.raises(MissingEmbeddingsError) as raised:
+        table2.embed_through_cache(cached + absent + absent[:1], cache)
+    assert raised.value.texts == tuple(absent)
+    assert cache.read_bytes() == PROBE_CACHE.read_bytes()
+
+
+def test_paco_embedding_cache_routes_every_minilm_embedding_of_the_process_through_its_file(tmp_path, monkeypatch):
+    from proposals.vla.generate import embedder
+
+    cache = tmp_path / "process.npz"
+    cache.write_bytes(PROBE_CACHE.read_bytes())
+    monkeypatch.setenv(CACHE_ENVIRONMENT, str(cache))
+    monkeypatch.setattr(SentenceEmbeddings, "_load_model", lambda self: pytest.fail("the encoder was loaded"))
+    texts = list(SentenceEmbeddings.from_cache(PROBE_CACHE).texts[4:9])
+    np.testing.assert_array_equal(embedder("minilm")(texts), SentenceEmbeddings.from_cache(PROBE_CACHE).embed(texts))
 
 
 def test_paco_run_table2_sizes_cpu_default_full_and_trials():

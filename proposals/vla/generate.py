@@ -43,7 +43,7 @@ from envs.families import family_config, stack_instances, with_embeddings
 from envs.insertion import InsertionEnv
 from envs.rollout import make_batch_rollout
 from envs.scene import camera_mounts
-from proposals.sentence_embeddings import SentenceEmbeddings
+from proposals.sentence_embeddings import process_embedder
 from proposals.vla.checkpoint import DEFAULT_CHECKPOINT, read_metadata
 from proposals.vla.config import TOKEN_LENGTH, VLAConfig
 from proposals.vla.data import Resolution, SPLITS, write_manifest, write_shard
@@ -57,7 +57,7 @@ EMBEDDINGS = ("minilm", "bag-of-words")
 def embedder(kind: str):
     """texts -> (N, 384) float32 for an embedding kind of `EMBEDDINGS`."""
     if kind == "minilm":
-        return SentenceEmbeddings().embed
+        return process_embedder()
     if kind == "bag-of-words":
         return lambda texts: synthetic_sentence_embedding(
             np.stack([language.tokenize(text, TOKEN_LENGTH) for text in texts]))
