@@ -54,7 +54,7 @@ from websockets.sync.client import connect
 
 from hardware import wire
 from hardware.served_sources import source_for_method
-from hardware.sources import AsyncClient
+from hardware.sources import AsyncClient, method
 from hardware.wire import ErrorReply, Welcome, WireError, WireLimits
 from paco_jax.observation import Observation
 
@@ -506,15 +506,16 @@ class RemoteAsyncClient(AsyncClient):
 
 def open_remote_services(url: str, sources: Mapping[str, str], *, token: Optional[bytes] = None,
                          settings: RemoteSettings = RemoteSettings(), timeout_s: float = 5.0,
-                         optional: Sequence[str] = ()) -> dict:
+                         optional: Sequence[str] = (), instruction: Optional[str] = None) -> dict:
     """One started, connected `RemoteService` per key of `sources` (method name -> source name). A key in
     `optional` whose source the server says it does not serve (`unknown_source`) is left out of the result
     (the caller runs it in-process and says so); any other key that does not connect within `timeout_s`
-    raises ValueError naming the URL, the source and the last error (the ones opened are closed again)."""
+    raises ValueError naming the URL, the source and the last error (the ones opened are closed again).
+    `instruction`: the instruction's text, sent with every request (`RemoteService`)."""
     opened = {}
     try:
         for key, source in sources.items():
-            remote = RemoteService(url, source, token=token, settings=settings).start()
+            remote = RemoteService(url, source, token=token, settings=settings, instruction=instruction).start()
             opened[key] = remote
             remote.wait_settled(timeout_s)
             if remote.connected:
@@ -530,6 +531,14 @@ def open_remote_services(url: str, sources: Mapping[str, str], *, token: Optiona
             remote.close()
         raise
     return opened
+
+
+def _default_source(method_name: str) -> str:
+    """The server's source of a method: the registered one that serves it, or for a method only a server runs
+    (`hardware.sources.REMOTE_METHODS`: its model is registered in the server's process, not here) its own name."""
+    if method(method_name).remote_only:
+        return method_name
+    return source_for_method(method_name)
 
 
 class VlaPlan(NamedTuple):
@@ -555,7 +564,7 @@ def vla_plan(url: Optional[str], methods, source: Optional[str], token_file, pac
     if source is not None and len(methods) != 1:
         raise ValueError(f"--vla-source goes with exactly one --method (got {', '.join(methods)})")
     try:
-        pairs = tuple((name, source or source_for_method(name)) for name in methods)
+        pairs = tuple((name, source or _default_source(name)) for name in methods)
     except ValueError as error:
         raise ValueError(f"--vla: {error}") from None
     token = wire.read_token(token_file, what="--vla-token-file")

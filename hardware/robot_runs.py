@@ -89,6 +89,8 @@ class Options:
     cameras: bool = False  # the twin's wrist and external cameras: proposals through the vision client, videos kept
     camera_size: tuple = (640, 480)  # the twin cameras' resolution (the nominal D400 intrinsics scaled to it)
     camera_calibrations: tuple = ()  # CameraCalibration files whose intrinsics and extrinsics the twin uses
+    camera_mounts: Optional[Path] = None  # a mounts file (hardware.twin_cameras.save_mounts): where the twin's cameras sit
+    instruction: Optional[str] = None  # the instruction's text, sent with every request to a proposal server
 
 
 # ---------------------------------------------------------------------------------------------- site (arm)
@@ -347,8 +349,19 @@ def camera_settings(options: Options) -> Optional[dict]:
             if calibration.role in calibrations:
                 raise RunError(f"--camera-calibration: two calibrations of the {calibration.role} camera")
             calibrations[calibration.role] = calibration
+    mounts = {}
+    if options.camera_mounts is not None:
+        from hardware.twin_cameras import load_mounts
+
+        try:
+            mounts = load_mounts(options.camera_mounts)
+        except ValueError as error:
+            raise RunError(f"--camera-mounts {options.camera_mounts}: {error}") from None
+        both = sorted(set(mounts) & set(calibrations))
+        if both:
+            raise RunError(f"--camera-mounts and --camera-calibration both place the {both[0]} camera")
     width, height = options.camera_size
-    return {"width": width, "height": height, "calibrations": calibrations}
+    return {"width": width, "height": height, "calibrations": calibrations, "mounts": mounts}
 
 
 def open_session(options: Options, task=None):
@@ -422,13 +435,19 @@ def run_command(options: Options, out=None) -> list:
             try:
                 remotes = open_remote_services(options.vla, dict(options.vla_sources), token=options.vla_token,
                                                optional=[m for m, _ in options.vla_sources
-                                                         if m not in options.vla_required])
+                                                         if m not in options.vla_required],
+                                               instruction=options.instruction)
             except ValueError as error:
                 raise RunError(str(error)) from None
             for name, source in options.vla_sources:
                 print(f"{name:12s} proposals from {source!r} at {options.vla}" if name in remotes else
                       f"{name:12s} proposals in-process: the server at {options.vla} does not serve {source!r} "
                       "(--method all; name the method to require it)", file=out, flush=True)
+        served_only = [name for name in options.methods if method(name).remote_only and name not in remotes]
+        if served_only:
+            raise RunError(f"--method {served_only[0]}: its proposals come only from a proposal server; pass --vla "
+                           "ws://HOST:PORT of `paco serve proposal --plugin experiments.vla_serve --source "
+                           f"{served_only[0]} --checkpoint CKPT`")
         settings = dataclasses.replace(settings, sensor_offset_in_tcp_m=session.sensor_offset_in_tcp_m)
         calibration = _load_or_calibrate(options, session, settings, out)
         revision = git_revision()
@@ -467,7 +486,7 @@ def run_command(options: Options, out=None) -> list:
                           "calibration": calibration.to_dict(), "git": revision, "robot": session.description,
                           "pace": "realtime" if session.realtime else "lockstep", "task_name": options.task,
                           "task": twin_task.to_dict() if twin_task is not None else {"site": str(options.site)},
-                          "proposal_service": service_record}
+                          "proposal_service": service_record, "instruction": options.instruction}
                 path = _trial_path(trials_dir, spec.record_name, index)
                 with contextlib.ExitStack() as stack:
                     if cameras:

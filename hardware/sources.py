@@ -389,6 +389,7 @@ class Method:
     make_service: Callable[[ShieldConfig], Callable[[Observation], dict]]
     supervisor: str
     privileged: bool = False
+    remote_only: bool = False  # its proposals come only from a proposal server (`paco robot run --vla`)
 
     @property
     def source_id(self) -> int:
@@ -400,21 +401,39 @@ def _fixed(service: Callable[[Observation], dict]) -> Callable[[ShieldConfig], C
     return lambda config: service
 
 
+def _served_only(name: str) -> Callable[[ShieldConfig], Callable[[Observation], dict]]:
+    """The service factory of a method the robot process cannot run itself (a learned model: no torch, no
+    JAX here): asking for it raises, naming how to serve it."""
+
+    def make(config: ShieldConfig):
+        raise ValueError(f"method {name!r} runs only through a proposal server: start `paco serve proposal "
+                         f"--plugin experiments.vla_serve --source {name} --checkpoint CKPT` and pass --vla ws://HOST:PORT")
+
+    return make
+
+
 METHODS: Mapping[str, Method] = {
     "oracle": Method("oracle", "oracle", _fixed(oracle_service), "shield", privileged=True),
     "nonsemantic": Method("nonsemantic", "nonsemantic_shield", _fixed(nonsemantic_service), "shield"),
     "energy-tank": Method("energy-tank", "energy_tank", energy_tank_service, "energy_tank"),
 }
+# Methods whose proposals only a proposal server gives (not part of `all`): the learned model, served by
+# `experiments.vla_serve` ("paco-vla": the `hardware.report` row "PaCo-VLA"), never given the task's truth.
+REMOTE_METHODS: Mapping[str, Method] = {
+    "paco-vla": Method("paco-vla", "paco-vla", _served_only("paco-vla"), "shield", remote_only=True),
+}
 
 
 def method(name: str) -> Method:
+    if name in REMOTE_METHODS:
+        return REMOTE_METHODS[name]
     if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}; choose one of: {', '.join(METHODS)}")
+        raise ValueError(f"unknown method {name!r}; choose one of: {', '.join([*METHODS, *REMOTE_METHODS])}")
     return METHODS[name]
 
 
 def method_names(names: Sequence[str]) -> list:
-    """Expand `all` and check every name."""
+    """Expand `all` (the in-process methods, `METHODS`) and check every name."""
     expanded = []
     for name in names:
         for item in (METHODS if name == "all" else [name]):

@@ -34,9 +34,11 @@ shows as late and dropped frames (`counters()["drops"]`, `"stale"`), as a starve
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import threading
 import time
+from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
@@ -104,15 +106,24 @@ def _mount_extrinsics(mount, parent: str) -> RigidTransform:
 
 
 def nominal_specs(scene, *, width: int = 640, height: int = 480, fps: float = TWIN_FPS,
-                  calibrations: Optional[Mapping] = None) -> dict:
+                  calibrations: Optional[Mapping] = None, mounts: Optional[Mapping] = None) -> dict:
     """role -> `TwinCameraSpec`: the scene's camera mounts (`envs.scene.camera_mounts`: the wrist bracket on
     the carrier, whose origin is the TCP; the overview stand in the world, which is the twin's base frame)
-    with nominal D400 intrinsics, or, per role given in `calibrations` (role -> CameraCalibration), that
-    calibration's intrinsics and extrinsics: the twin then sees from where the arm's cameras were found."""
+    with nominal D400 intrinsics; per role given in `mounts` (role -> `hardware.cameras.RigidTransform` of the
+    optical frame in the role's parent frame) the camera is mounted there instead (where a workcell bolted it:
+    a learned model's own camera poses, `experiments.vla_serve mounts`), nominal intrinsics kept; per role
+    given in `calibrations` (role -> CameraCalibration), that calibration's intrinsics and extrinsics: the twin
+    then sees from where the arm's cameras were found."""
     overview, wrist = camera_mounts(scene)
     specs = {"wrist": TwinCameraSpec("wrist", nominal_intrinsics(width, height), _mount_extrinsics(wrist, "tool"), fps),
              "external": TwinCameraSpec("external", nominal_intrinsics(width, height),
                                         _mount_extrinsics(overview, "base"), fps)}
+    for role, transform in (mounts or {}).items():
+        if role not in specs:
+            raise ValueError(f"nominal_specs: mounts has unknown role {role!r}")
+        if not isinstance(transform, RigidTransform):
+            raise ValueError(f"nominal_specs: the {role} mount must be a RigidTransform, got {type(transform).__name__}")
+        specs[role] = TwinCameraSpec(role, nominal_intrinsics(width, height), transform, fps)
     for role, calibration in (calibrations or {}).items():
         if role not in specs:
             raise ValueError(f"nominal_specs: calibrations has unknown role {role!r}")
@@ -358,10 +369,46 @@ class TwinCameraRig:
         self.stop_realtime()
 
 
+MOUNTS_FORMAT = "paco-camera-mounts/1"
+
+
+def save_mounts(path, mounts: Mapping, *, note: str = "") -> Path:
+    """Write role -> RigidTransform camera mounts as JSON (`load_mounts` reads it back)."""
+    for role, transform in mounts.items():
+        if role not in ("wrist", "external") or not isinstance(transform, RigidTransform):
+            raise ValueError(f"save_mounts: expected role -> RigidTransform for 'wrist'/'external', got {role!r}")
+    path = Path(path)
+    path.write_text(json.dumps({"format": MOUNTS_FORMAT, "note": note,
+                                "mounts": {role: t.to_dict() for role, t in mounts.items()}}, indent=1) + "\n")
+    return path
+
+
+def load_mounts(path) -> dict:
+    """role -> RigidTransform of a mounts file (`save_mounts`); ValueError naming the file and the field."""
+    path = Path(path)
+    try:
+        fields = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: cannot read camera mounts ({error})") from None
+    if not isinstance(fields, dict) or fields.get("format") != MOUNTS_FORMAT or not isinstance(fields.get("mounts"), dict):
+        raise ValueError(f"{path}: not a {MOUNTS_FORMAT} file (a JSON object with format and mounts)")
+    mounts = {}
+    for role, value in fields["mounts"].items():
+        if role not in ("wrist", "external"):
+            raise ValueError(f"{path}: unknown camera role {role!r} (wrist or external)")
+        transform = RigidTransform.from_dict(value, f"{path}: mounts.{role}")
+        parent = "tool" if role == "wrist" else "base"
+        if transform.parent != parent:
+            raise ValueError(f"{path}: mounts.{role} must have parent {parent!r}, got {transform.parent!r}")
+        mounts[role] = transform
+    return mounts
+
+
 def open_rig(twin, *, width: int = 640, height: int = 480, fps: float = TWIN_FPS, latency_s: float = 0.03,
-             calibrations: Optional[Mapping] = None, roles: Sequence[str] = ("wrist", "external")) -> TwinCameraRig:
+             calibrations: Optional[Mapping] = None, mounts: Optional[Mapping] = None,
+             roles: Sequence[str] = ("wrist", "external")) -> TwinCameraRig:
     """A rig of the twin's cameras (`nominal_specs`), only `roles`."""
-    specs = nominal_specs(twin.scene, width=width, height=height, fps=fps, calibrations=calibrations)
+    specs = nominal_specs(twin.scene, width=width, height=height, fps=fps, calibrations=calibrations, mounts=mounts)
     unknown = sorted(set(roles) - set(specs))
     if unknown:
         raise ValueError(f"open_rig: unknown camera role(s) {unknown}; known: {sorted(specs)}")

@@ -33,9 +33,13 @@ Messages, in the order a connection sees them:
                "tank_energy": F, "believed_ports": [[F, F, F], ...] (1..max_ports rows),
                "port_present": [B, ...] (one per believed port),
                "program_target": I, "context_id": I,
-               "frames": {NAME: {"shape": [H, W, C], "data": BIN}} (uint8, row-major; {} for none),
+               "frames": {NAME: FRAME} ({} for none),
                "frames_time_s": F | nil, "instruction_tokens": [I, ...] | nil,
                "instruction_embedding": [F, ...] | nil, "loop_time_s": F | nil, "instruction": TEXT | nil}
+    FRAME     {"shape": [H, W, C], "data": BIN} (uint8, row-major), and for a camera frame (an RGBDFrame) also
+              {"depth": BIN | nil (uint16 little-endian, H x W, aligned to the colour image, 0 = no depth),
+               "depth_scale_m": F, "stamp_s": F,
+               "intrinsics": {"fx": F, "fy": F, "ppx": F, "ppy": F, "model": TEXT, "coeffs": [F x 5]}}
     TRUTH     `TaskTruth` (oracle sources only):
               {"target_port": I, "material": I, "force_limit_n": F, "port_positions": [[F, F, F], ...],
                "fixture_shift": [F x 3], "instruction_valid": B}  (the last two optional: zeros and true)
@@ -45,9 +49,11 @@ Messages, in the order a connection sees them:
 What nil means, each way: the loop's "nothing measured" (a wrench with a non-finite entry, a stamp of -inf)
 travels as nil and comes back as NaN x 6 and -inf; an unset `frames_time_s` / `loop_time_s` (NaN) and an
 absent instruction travel as nil and come back as NaN / None. `frames` carries uint8 images: an
-`hardware.cameras.RGBDFrame` (the robot's vision client) travels as its colour image under its role (its
-depth does not travel in this version), a plain (H, W, C) uint8 array as it is; the server's source sees
-name -> read-only (H, W, C) uint8 arrays, or `frames=None` when none were sent. `instruction` is the
+`hardware.cameras.RGBDFrame` (the robot's vision client) travels under its role as its colour image with
+its aligned raw depth, depth scale, capture stamp and the colour stream's intrinsics, and the server's
+source sees it as a `CameraFrame` (read-only arrays; what a learned model needs to resample the view it was
+trained on, `experiments.vla_serve`); a plain (H, W, C) uint8 array travels as it is and is seen as a
+read-only array; `frames=None` when none were sent. `instruction` is the
 instruction's text (the `Observation` holds its tokens and embedding; the text travels beside it, in
 `ObservationRequest.instruction`).
 
@@ -69,12 +75,12 @@ import re
 import socket
 import stat
 from pathlib import Path
-from typing import Mapping, Optional, Tuple
+from typing import Mapping, NamedTuple, Optional, Tuple
 
 import msgpack
 import numpy as np
 
-from hardware.cameras import RGBDFrame
+from hardware.cameras import DISTORTION_MODELS, Intrinsics, RGBDFrame
 from paco_jax.observation import Observation, TaskTruth
 from paco_jax.types import Schedule
 
@@ -150,6 +156,19 @@ class ObservationRequest:
     request_id: int
     observation: Observation
     instruction: Optional[str] = None  # the instruction's text, where the robot sends it
+
+
+class CameraFrame(NamedTuple):
+    """A camera frame as a server's source sees it (an `hardware.cameras.RGBDFrame` that travelled): `color`
+    (H, W, 3) uint8 and `depth` (H, W) uint16 raw units (or None), both read-only, metres = raw x
+    `depth_scale_m`; `stamp_s` the capture time on the robot's loop clock; `intrinsics` the colour stream's
+    (`hardware.cameras.Intrinsics`, which the aligned depth shares)."""
+
+    color: np.ndarray
+    depth: Optional[np.ndarray]
+    depth_scale_m: float
+    stamp_s: float
+    intrinsics: Intrinsics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -456,8 +475,32 @@ def decode_welcome(data, limits: WireLimits = DEFAULT_LIMITS):
 # --------------------------------------------------------------------------------------------- observations
 
 def _frame_image(frame) -> np.ndarray:
-    """The uint8 image a frame travels as: an RGBDFrame's colour image, or the array itself."""
-    return np.asarray(frame.color if isinstance(frame, RGBDFrame) else frame)
+    """The uint8 image a frame travels as: a camera frame's colour image, or the array itself."""
+    return np.asarray(frame.color if isinstance(frame, (RGBDFrame, CameraFrame)) else frame)
+
+
+_INTRINSIC_NUMBERS = ("fx", "fy", "ppx", "ppy")
+
+
+def _camera_fields(name: str, frame, shape) -> dict:
+    """What a camera frame carries beside its colour image: raw depth, depth scale, stamp, intrinsics."""
+    where = f"sensed.frames.{name}"
+    depth = frame.depth
+    if depth is not None:
+        depth = np.asarray(depth)
+        if depth.dtype != np.uint16 or depth.shape != tuple(shape[:2]):
+            raise WireError("malformed", f"field '{where}.depth' must be uint16 of shape {tuple(shape[:2])} (aligned "
+                            f"to the colour image), got {depth.dtype} {depth.shape}", field=f"{where}.depth")
+        depth = np.ascontiguousarray(depth, dtype="<u2").tobytes()
+    k = frame.intrinsics
+    if (k.height, k.width) != tuple(shape[:2]):
+        raise WireError("malformed", f"field '{where}.intrinsics' are {k.width}x{k.height} but the image is "
+                        f"{shape[1]}x{shape[0]}", field=f"{where}.intrinsics")
+    scale = _finite_list([frame.depth_scale_m], f"{where}.depth_scale_m")[0] if depth is not None else 0.0
+    return {"depth": depth, "depth_scale_m": scale, "stamp_s": _finite_or_nil(frame.stamp_s, f"{where}.stamp_s"),
+            "intrinsics": {**{key: _finite_list([getattr(k, key)], f"{where}.intrinsics.{key}")[0]
+                              for key in _INTRINSIC_NUMBERS},
+                           "model": k.model, "coeffs": _finite_list(k.coeffs, f"{where}.intrinsics.coeffs", 5)}}
 
 
 def encode_observation(request_id: int, observation: Observation, *, oracle: bool,
@@ -477,6 +520,8 @@ def encode_observation(request_id: int, observation: Observation, *, oracle: boo
         image = _frame_image(frame)
         _check_frame(name, image.shape, image.dtype, limits)
         frames[name] = {"shape": list(image.shape), "data": np.ascontiguousarray(image).tobytes()}
+        if isinstance(frame, (RGBDFrame, CameraFrame)):  # a decoded one travels on as it came
+            frames[name].update(_camera_fields(name, frame, image.shape))
     wrench = np.asarray(o.wrench, dtype=np.float64)
     if instruction is not None and (not isinstance(instruction, str) or len(instruction) > limits.max_text_chars):
         raise WireError("oversized", f"field 'sensed.instruction' must be a text of at most {limits.max_text_chars} "
@@ -624,7 +669,7 @@ def _or(value, default):
     return default if value is None else value
 
 
-def _decode_frame(name, value, limits: WireLimits, request_id) -> np.ndarray:
+def _decode_frame(name, value, limits: WireLimits, request_id):
     frame = _Fields(value, f"sensed.frames.{name}", request_id)
     shape_value = frame.get("shape")
     if not (isinstance(shape_value, list) and len(shape_value) == 3 and all(type(n) is int for n in shape_value)):
@@ -640,10 +685,40 @@ def _decode_frame(name, value, limits: WireLimits, request_id) -> np.ndarray:
     expected = shape_value[0] * shape_value[1] * shape_value[2]
     if len(data) != expected:
         raise frame.error("malformed", "data", f"holds {len(data)} bytes; shape {shape_value} of uint8 needs {expected}")
-    frame.done()
     array = np.frombuffer(data, dtype=np.uint8).reshape(shape_value)
     array.flags.writeable = False
-    return array
+    if "intrinsics" not in value:  # a plain image
+        frame.done()
+        return array
+    height, width = shape_value[:2]
+    depth_data = frame.get("depth")
+    depth = None
+    if depth_data is not None:
+        if not isinstance(depth_data, bytes):
+            raise frame.error("malformed", "depth", f"must be binary or nil, got {type(depth_data).__name__}")
+        if len(depth_data) != 2 * height * width:
+            raise frame.error("malformed", "depth", f"holds {len(depth_data)} bytes; {height} x {width} uint16 needs "
+                              f"{2 * height * width}")
+        depth = np.frombuffer(depth_data, dtype="<u2").reshape(height, width).astype(np.uint16, copy=False)
+        depth.flags.writeable = False
+    scale = frame.real("depth_scale_m")
+    if depth is not None and not scale > 0:
+        raise frame.error("malformed", "depth_scale_m", f"must be > 0 with a depth image, got {scale}")
+    stamp = frame.real("stamp_s", nullable=True)
+    k = _Fields(frame.get("intrinsics"), f"sensed.frames.{name}.intrinsics", request_id)
+    numbers = {key: k.real(key) for key in _INTRINSIC_NUMBERS}
+    model = k.text("model", 64)
+    if model not in DISTORTION_MODELS:
+        raise k.error("malformed", "model", f"must be one of {DISTORTION_MODELS}, got {model!r}")
+    coeffs = k.vector("coeffs", 5)
+    k.done()
+    try:
+        intrinsics = Intrinsics(width, height, model=model, coeffs=tuple(coeffs.tolist()), **numbers)
+    except ValueError as error:
+        raise k.error("malformed", "fx", f"does not describe a pinhole: {error}") from None
+    frame.done()
+    return CameraFrame(color=array, depth=depth, depth_scale_m=scale, stamp_s=math.nan if stamp is None else stamp,
+                       intrinsics=intrinsics)
 
 
 # --------------------------------------------------------------------------------------------- replies

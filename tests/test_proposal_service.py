@@ -416,8 +416,10 @@ def test_through_the_vision_client_the_camera_frames_reach_the_source_and_the_li
         kinds = [event.kind for event in client.drain_events()]
     asked = source.requests[0].observation
     shown = camera.delivered[-1]
-    assert set(asked.frames) == {"wrist"} and asked.frames["wrist"].shape == shown.color.shape
-    np.testing.assert_array_equal(asked.frames["wrist"], shown.color)  # the colour image, as captured
+    assert set(asked.frames) == {"wrist"} and asked.frames["wrist"].color.shape == shown.color.shape
+    np.testing.assert_array_equal(asked.frames["wrist"].color, shown.color)  # the colour image, as captured
+    np.testing.assert_array_equal(asked.frames["wrist"].depth, shown.depth)  # and its aligned depth
+    assert asked.frames["wrist"].stamp_s == shown.stamp_s and asked.frames["wrist"].intrinsics == shown.intrinsics
     assert float(asked.time_s) == shown.stamp_s == float(asked.frames_time_s) and float(asked.loop_time_s) == 10.05
     assert bool(proposal.present) and float(proposal.issued_s) == shown.stamp_s  # issued when the scene was seen
     assert kinds == ["vla_connected"]

@@ -3,6 +3,7 @@ limit (no sockets here; tests/test_proposal_service.py puts these bytes on a loo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -111,11 +112,30 @@ def test_what_the_robot_did_not_measure_or_set_travels_as_nil_and_comes_back_as_
     assert got.instruction_tokens is None and got.instruction_embedding is None
 
 
-def test_a_camera_frame_travels_as_its_colour_image_under_its_role():
+def test_a_camera_frame_travels_with_its_depth_stamp_and_intrinsics_under_its_role():
     rgbd = make_frame(3, role="wrist", stamp_s=1.45)  # an RGBDFrame as the robot's cameras deliver it
     got = wire.decode_observation(wire.encode_observation(1, observation(frames={"wrist": rgbd}), oracle=False),
                                   oracle=False).observation
-    np.testing.assert_array_equal(got.frames["wrist"], rgbd.color)
+    frame = got.frames["wrist"]
+    assert isinstance(frame, wire.CameraFrame)
+    np.testing.assert_array_equal(frame.color, rgbd.color)
+    assert frame.depth.dtype == np.uint16 and not frame.depth.flags.writeable and not frame.color.flags.writeable
+    np.testing.assert_array_equal(frame.depth, rgbd.depth)  # raw units, exactly
+    assert frame.depth_scale_m == rgbd.depth_scale_m and frame.stamp_s == 1.45
+    assert frame.intrinsics == rgbd.intrinsics
+    # without depth: nil on the wire, None for the source
+    bare = make_frame(4, role="wrist", stamp_s=1.5, depth=False)
+    got = wire.decode_observation(wire.encode_observation(2, observation(frames={"wrist": bare}), oracle=False),
+                                  oracle=False).observation
+    assert got.frames["wrist"].depth is None and got.frames["wrist"].stamp_s == 1.5
+
+
+def test_a_camera_frame_whose_depth_is_not_aligned_to_its_colour_image_is_refused_before_sending():
+    rgbd = make_frame(3, role="wrist", stamp_s=1.45)
+    bad = dataclasses.replace(rgbd, depth=rgbd.depth[:-1])
+    with pytest.raises(WireError) as error:
+        wire.encode_observation(1, observation(frames={"wrist": bad}), oracle=False)
+    assert error.value.field == "sensed.frames.wrist.depth" and "aligned" in str(error.value)
 
 
 def test_the_truth_is_on_the_wire_only_for_an_oracle_and_refused_otherwise():

@@ -6,6 +6,8 @@ dispatch to `hardware.robot_runs`' commands. No JAX.
     paco robot calibrate --robot twin --out DIR            fit bias and tool load from 7 static poses
     paco robot run --robot twin --method all --trials 10   paired trials, one record per trial
     paco robot run ... --vla ws://HOST:PORT                 the same, proposals from `paco serve proposal`
+    paco robot run --direct --realtime --cameras --method paco-vla --vla ws://HOST:PORT --instruction TEXT
+                                                           the learned model on the twin's rendered frames
     paco robot run --robot twin --direct --cameras          the twin's rendered cameras, vision client, videos
     paco robot run --robot twin --task ev-gun --trials 15  the EV charging-gun transfer task (DIR/trials-ev-gun)
     paco robot report --out DIR                            Table 4 from DIR/trials, the transfer line if any
@@ -25,7 +27,7 @@ from typing import Optional, Sequence
 from hardware import robot_runs
 from hardware.robot_runs import (DEFAULT_OUT, Options, RunError, calibrate_command, load_site, report_command,
                                  run_command)
-from hardware.sources import METHODS, method_names
+from hardware.sources import METHODS, REMOTE_METHODS, method_names
 
 ROBOT_FORMS = "twin or aubo://HOST[:PORT]"
 FT_FORMS = "twin, serial:///dev/ttyUSB0[?baud=N] or tcp://HOST[:PORT]"
@@ -65,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="connector (Table 4) or ev-gun (the EV charging-gun transfer task; twin: its scene)")
         if name == "run":
             sub.add_argument("--method", action="append", default=None,
-                             help=f"{' | '.join(METHODS)} | all (repeatable; default all)")
+                             help=f"{' | '.join(METHODS)} | all (repeatable; default all), or "
+                                  f"{' | '.join(REMOTE_METHODS)} with --vla (the learned model, served)")
             sub.add_argument("--trials", default="10", help="trials per method (integer >= 1, default 10)")
             sub.add_argument("--max-time", default="4.0", help="seconds per trial before a timeout (default 4.0)")
             sub.add_argument("--max-overruns", default="5",
@@ -76,11 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
                              help="with --vla and one --method: the server's source to use (default: the method's own)")
             sub.add_argument("--vla-token-file", type=Path, default=None,
                              help="with --vla: file (chmod 600) with the server's token; else $PACO_PROPOSAL_TOKEN")
+            sub.add_argument("--instruction", default=None,
+                             help="with --vla: the instruction's text, sent with every request (a learned model "
+                                  "reads it; without one it abstains)")
             sub.add_argument("--cameras", action="store_true",
                              help="twin with --direct: render the wrist (D435i) and external (D415) cameras; "
                                   "proposals go through the vision client and every trial keeps both videos")
             sub.add_argument("--camera-size", default="640x480",
                              help="with --cameras: WIDTHxHEIGHT, 4:3 (default 640x480; nominal D400 intrinsics scaled)")
+            sub.add_argument("--camera-mounts", type=Path, default=None,
+                             help="with --cameras: a camera mounts file (python -m experiments.vla_serve mounts) placing "
+                                  "the twin's cameras where the learned model's were")
             sub.add_argument("--camera-calibration", type=Path, action="append", default=None,
                              help="with --cameras: a camera calibration file (paco robot camera calibrate) whose "
                                   "intrinsics and extrinsics the twin's camera of that role takes (repeatable)")
@@ -170,10 +179,22 @@ def check_options(args: argparse.Namespace) -> Options:
             if not (16 <= width <= 1024 and width * 3 == height * 4 and width % 4 == 0):
                 raise UsageError(f"--camera-size must be 4:3 with a width divisible by 4 in [16, 1024], "
                                  f"got {args.camera_size!r}")
+            if args.camera_mounts is not None and not args.camera_mounts.is_file():
+                raise UsageError(f"--camera-mounts {args.camera_mounts}: no such file")
             options.update(cameras=True, camera_size=(width, height),
-                           camera_calibrations=tuple(args.camera_calibration or ()))
-        elif args.camera_calibration or args.camera_size != "640x480":
-            raise UsageError("--camera-size and --camera-calibration apply with --cameras only")
+                           camera_calibrations=tuple(args.camera_calibration or ()), camera_mounts=args.camera_mounts)
+        elif args.camera_calibration or args.camera_size != "640x480" or args.camera_mounts is not None:
+            raise UsageError("--camera-size, --camera-mounts and --camera-calibration apply with --cameras only")
+        if args.instruction is not None:
+            if args.vla is None:
+                raise UsageError("--instruction goes with --vla: the text is sent to the proposal server")
+            if not args.instruction.strip() or len(args.instruction) > 512:
+                raise UsageError(f"--instruction must be a text of 1 to 512 characters, got {len(args.instruction)}")
+            options.update(instruction=args.instruction)
+        remote_only = [name for name in methods if REMOTE_METHODS.get(name) is not None]
+        if remote_only and args.vla is None:
+            raise UsageError(f"--method {remote_only[0]} needs --vla ws://HOST:PORT: the learned model runs in a "
+                             "proposal server (paco serve proposal --plugin experiments.vla_serve ...)")
         if args.vla is not None or args.vla_source is not None or args.vla_token_file is not None:
             # the serve extra (websockets, msgpack) is needed only with --vla
             from hardware.remote_service import vla_plan
