@@ -23,6 +23,7 @@ What these tests prove:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import types
 
@@ -35,7 +36,7 @@ torch = pytest.importorskip("torch")  # the model needs the learn extra
 from envs.camera import SceneCameras, part_finish, render_views, sensed  # noqa: E402
 from envs.scene import HOME_TIP_HEIGHT_M, camera_mounts as scene_camera_mounts  # noqa: E402
 from experiments import vla_serve  # noqa: E402
-from hardware import served_sources, wire  # noqa: E402
+from hardware import robot_runs, served_sources, wire  # noqa: E402
 from hardware.cameras import FrameLimits, Intrinsics, RGBDFrame  # noqa: E402
 from hardware.shield_np import gate, shield_init  # noqa: E402
 from hardware.sources import proposal_from_reply  # noqa: E402
@@ -353,3 +354,89 @@ def test_through_the_server_and_the_robots_client_a_twin_frame_gets_an_accepted_
         finally:
             link.close()
     assert reply["binding_valid"] is True and gate_reasons(reply, float(observation.time_s)) == -1
+
+
+# ------------------------------------------------------------------------------------------- twin trials
+
+def test_a_lockstep_twin_trial_on_the_learned_source_through_the_server_runs_and_is_recorded(vla, tmp_path):
+    """The loop, the twin's rendered cameras at the model's mounts, the vision client and the server's wire, on
+    the twin's simulated clock (lock-step: the loaded CI machine cannot pace it in real time; the reply is
+    received after the loop's service latency model). `paco robot run --vla` is the real-time one (slow test)."""
+    from hardware.loop import LoopContext, LoopSettings, make_supervisor, pose_metrics, run_trial
+    from hardware.proposal_server import ProposalServer, ServerSettings, ServerThread
+    from hardware.recorder import TrialRecorder, read_trial
+    from hardware.remote_service import RemoteService, RemoteSettings
+    from hardware.sources import LockstepClient, method
+    from hardware.vision_client import VisionClient
+
+    geometry = checkpoint_geometry(read_metadata(DEFAULT_CHECKPOINT), DEFAULT_CHECKPOINT)
+    task = robot_runs.twin_task_for(2026, 0)
+    session = robot_runs.DirectTwinSession("fast", task, cameras={"width": SIZE[0], "height": SIZE[1],
+                                                                  "mounts": vla_serve.camera_mounts(geometry)})
+    spec = method("paco-vla")
+    try:
+        settings = dataclasses.replace(LoopSettings(max_time_s=4.0),
+                                       sensor_offset_in_tcp_m=session.sensor_offset_in_tcp_m)
+        calibration = robot_runs.run_calibration(session, settings)
+        session.reset(task)
+        trial_task = robot_runs.twin_trial_task(task)
+        with ServerThread(ProposalServer([vla_serve.served_source(vla)], ServerSettings(port=0))).start() as thread:
+            link = RemoteService(thread.url, "paco-vla", settings=RemoteSettings(reply_timeout_s=5.0),
+                                 instruction=INSTRUCTION).start()
+            try:
+                assert link.wait_connected(5.0), link.state()
+                client = VisionClient(LockstepClient(link, source_id=spec.source_id, context_id=0), session.cameras)
+                context = LoopContext(settings, trial_task, calibration, make_supervisor("shield", settings.shield),
+                                      pose_metrics(trial_task), privileged=bool(link.welcome.oracle))
+                header = {"trial_id": "paco-vla-000", "method": spec.record_name, "pair_id": "p0", "seed": 2026,
+                          "config": settings.shield, "supervisor": "shield", "privileged": context.privileged,
+                          "proposal_service": link.describe()}
+                with TrialRecorder(tmp_path / "paco-vla-000.trial", header) as recorder:
+                    result = run_trial(session.robot, session.sensor, client, context, session.pacer(settings),
+                                       recorder=recorder)
+                counts = link.counters()
+            finally:
+                link.close()
+    finally:
+        session.close()
+    trial = read_trial(tmp_path / "paco-vla-000.trial")
+    assert trial.header["privileged"] is False and trial.header["proposal_service"]["source"] == "paco-vla"
+    present = trial.samples["proposal_present"].astype(bool)
+    assert counts["replies"] >= 10 and counts["error_replies"] == 0 and present.sum() >= 10
+    assert trial.samples["accepted"].sum() >= 1  # the model's proposals reach the shield and some pass the gate
+    rejected = trial.samples["gate_reasons"][present & ~trial.samples["accepted"].astype(bool)]
+    assert np.all((rejected & ~int(GateReason.BINDING)) == 0)  # the only rejections are its own abstentions
+    print(f"lock-step twin trial on paco-vla: {result.stop_reason}, task {result.task_success}, "
+          f"{int(present.sum())} proposals, {int(trial.samples['accepted'].sum())} accepted")
+
+
+@pytest.mark.slow
+def test_paco_robot_run_vla_on_the_twin_gives_the_paco_vla_row_of_table_4(tmp_path):
+    """`paco robot run --robot twin --direct --realtime --cameras --camera-mounts M --method paco-vla --vla URL
+    --instruction TEXT` against `paco serve proposal --plugin experiments.vla_serve --source paco-vla`, then
+    the oracle on the same pairs, then `paco robot report`: a PaCo-VLA (remote) row beside the oracle's."""
+    import subprocess
+    import sys
+
+    from experiments.cli import robot as robot_cli
+    from hardware.report import build_table4
+
+    mounts = tmp_path / "mounts.json"
+    assert vla_serve.main(["mounts", "--out", str(mounts)]) == 0
+    server = subprocess.Popen([sys.executable, "-m", "experiments.cli", "serve", "proposal", "--plugin",
+                               "experiments.vla_serve", "--source", "paco-vla", "--checkpoint", str(DEFAULT_CHECKPOINT),
+                               "--port", "0", "--quiet"], stdout=subprocess.PIPE, text=True)
+    try:
+        line = server.stdout.readline()
+        assert line.startswith("listening on ") and "paco-vla" in line, line
+        url = line.split()[2]
+        common = ["run", "--robot", "twin", "--direct", "--realtime", "--cameras", "--camera-size", "160x120",
+                  "--camera-mounts", str(mounts), "--trials", "1", "--max-overruns", "10000", "--out", str(tmp_path)]
+        assert robot_cli.main(common + ["--method", "paco-vla", "--vla", url, "--instruction", INSTRUCTION]) == 0
+        assert robot_cli.main(common + ["--method", "oracle"]) == 0
+    finally:
+        server.terminate()
+        server.wait(10)
+    table = build_table4(tmp_path / "trials")
+    labels = [row[0] for row in table.rows]
+    assert "PaCo-VLA (remote)" in labels and "Oracle script (privileged)" in labels, labels
