@@ -25,7 +25,10 @@ only `--method all` asked for and the server does not serve runs in-process, and
 observations carry the task's truth only where the server declares the method's source an oracle
 (`LoopContext.privileged` is the welcome's `oracle`). The record
 header's `proposal_service` says where the proposals came from (`transport`: in-process or remote, with the
-URL and source); Table 4 gives remote trials their own rows.
+URL and source); Table 4 gives remote trials their own rows. A method only a server runs
+(`hardware.sources.REMOTE_METHODS`: "paco-vla", the learned model of `experiments.vla_serve`) needs `--vla`;
+`--instruction TEXT` is sent with every request (the learned model reads it), and `--camera-mounts FILE` puts
+the twin's cameras where the model's were (`hardware.twin_cameras.load_mounts`).
 
 Layout of `--out DIR`: `calibration.json`, `trials/<method>-<index>.trial`, `report/table4_real_robot.*`.
 """

@@ -1,6 +1,6 @@
 """The proposal service's wire format: what crosses the network between the robot loop and a proposal server.
 
-Owns the message types (`Hello`, `Welcome`, `ObservationRequest`, the proposal reply and the error reply),
+Owns the message types (`Hello`, `Welcome`, `ObservationRequest`, `CameraFrame`, the proposal reply and the error reply),
 their msgpack codec with every field checked (`encode_*` / `decode_*`, raising `WireError` that names the
 field and the limit), the limits (`WireLimits`) and the shared secret's form (`read_token`,
 `is_loopback_host`). What travels is the shared `paco_jax.observation.Observation` (its sensed fields) and,

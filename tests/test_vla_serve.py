@@ -440,3 +440,29 @@ def test_paco_robot_run_vla_on_the_twin_gives_the_paco_vla_row_of_table_4(tmp_pa
     table = build_table4(tmp_path / "trials")
     labels = [row[0] for row in table.rows]
     assert "PaCo-VLA (remote)" in labels and "Oracle script (privileged)" in labels, labels
+
+
+def test_paco_vla_is_a_method_only_a_server_runs_and_its_options_are_checked(tmp_path, capsys):
+    from experiments.cli import robot as robot_cli
+    from hardware.remote_service import vla_plan
+    from hardware.sources import method, method_names
+
+    assert "paco-vla" not in method_names(["all"]) and method("paco-vla").remote_only
+    assert not method("paco-vla").privileged and method("paco-vla").record_name == "paco-vla"
+    with pytest.raises(ValueError, match="only through a proposal server"):
+        method("paco-vla").make_service(CONFIG)
+    assert vla_plan("ws://127.0.0.1:9", ("paco-vla",), None, None, "realtime").sources == (("paco-vla", "paco-vla"),)
+    base = ["run", "--robot", "twin", "--direct", "--out", str(tmp_path)]
+    for argv, message in ((base + ["--method", "paco-vla"], "needs --vla"),
+                          (base + ["--instruction", "insert it"], "--instruction goes with --vla"),
+                          (base + ["--camera-mounts", str(tmp_path / "none.json")], "apply with --cameras")):
+        with pytest.raises(SystemExit):
+            robot_cli.main(argv)
+        assert message in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "paco-camera-mounts/1", "mounts": {"wrist": {"rotation": [[1,0,0],[0,1,0],[0,0,1]], '
+                   '"translation_m": [0,0,0], "parent": "base", "child": "c"}}}')
+    from hardware.twin_cameras import load_mounts
+
+    with pytest.raises(ValueError, match="must have parent 'tool'"):
+        load_mounts(bad)
