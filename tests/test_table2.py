@@ -231,6 +231,8 @@ def test_paco_run_table2_sizes_cpu_default_full_and_trials():
     assert cli.table2_settings_from(parser.parse_args(["run", "table2"]), accelerator=True).replicates == 16
     assert "table2" in cli.PARTS["all"] and cli.TABLE2_SWEEP == table2.SWEEP_NAME
     assert size("--live", "stand-in").live == table2.STAND_IN
+    if table2.learned_model_status() is None:  # the checkpoint loads here: "vla" names the learned model
+        assert size("--live", "vla").live == table2.LIVE_SOURCE and size("--live", "vla").uses_learned_model
 
 
 # ------------------------------------------------------------------------------- the sources' perturbations

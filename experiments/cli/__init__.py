@@ -288,7 +288,7 @@ def run_tables(parser, args) -> int:
 def table2_settings_from(args, accelerator: bool):
     """Table 2's settings from the options: `--trials` is replicates per family and difficulty, `--chunk`
     rollouts per saved chunk (both only where the table run is table2 itself)."""
-    from experiments.table2 import Table2Settings
+    from experiments.table2 import LIVE_SOURCE, Table2Settings
 
     own = args.table == "table2"
     if args.full:
@@ -301,7 +301,8 @@ def table2_settings_from(args, accelerator: bool):
         chunk = args.chunk
     else:
         chunk = ACCELERATOR_TABLE2_CHUNK if accelerator else CPU_TABLE2_CHUNK
-    return Table2Settings(replicates=replicates, seed=args.seed, chunk=chunk, live=args.live)
+    live = LIVE_SOURCE if args.live == "vla" else args.live  # the option's short name for the learned model
+    return Table2Settings(replicates=replicates, seed=args.seed, chunk=chunk, live=live)
 
 
 def view_trial(parser, args) -> int:
