@@ -141,6 +141,7 @@ def test_a_stored_sweep_with_other_settings_is_refused_before_any_work(smoke, ca
     assert (out / "table1_top.csv").stat().st_mtime_ns == top_written  # not even the contract half ran
 
 
+@pytest.mark.slow  # the same resumable sweep (experiments.sweep) is killed and resumed in CI by tests/test_table2.py
 def test_a_sweep_killed_after_its_first_chunk_resumes_to_byte_identical_tables(smoke, tmp_path):
     reference, _ = smoke
     out = tmp_path / "killed"
@@ -217,7 +218,10 @@ def check_alone_matches_switch(folder: Path, controller: str):
         assert abs(float(alone.depth[instance]) - float(stored["depth"])) < 2e-4, (controller, instance)
 
 
-@pytest.mark.parametrize("controller", TABLE1_CONTROLLERS)
+# ~150 s a controller on a 2-core CPU: CI runs the learned model's (the switch source's newest member, with the
+# camera and the model inside the scan); `-m slow` runs the other seven
+@pytest.mark.parametrize("controller", [name if name == "paco-vla" else pytest.param(name, marks=pytest.mark.slow)
+                                        for name in TABLE1_CONTROLLERS])
 def test_every_controller_alone_gives_the_outcomes_it_has_inside_the_switch_source(smoke, controller):
     check_alone_matches_switch(smoke[0], controller)
 

@@ -127,6 +127,7 @@ def test_theorem_1_holds_on_1e7_audited_dynamic_samples(dtype):
     assert all(total[name] == 0 for name in CHECKS + ("contract",)), total
 
 
+@pytest.mark.slow  # ~180 s; in CI the negative controls run on sampled inputs (test_shield_contract.py, test_audit.py)
 def test_table1_top_dynamic_rows_show_each_ablation_breaking_its_own_conclusions():
     """The rows of `paco run contract`'s dynamic table at a small size, twice: the same bytes both times."""
     from experiments.contract import ContractSettings, dynamic_table
