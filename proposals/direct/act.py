@@ -22,15 +22,17 @@ As published:
 * AdamW, weight decay 1e-4, constant learning rate.
 
 Deviations, and why:
-* language: the instruction embedding (384, frozen MiniLM) enters the decoder's encoder as one more token
-  (linear projection, learned position); ACT has no language and the semantic tasks need it;
+* language: ACT has none and the semantic tasks need it. The instruction embedding (384, frozen MiniLM)
+  modulates the backbone's feature map by FiLM (as RT-1's FiLM-conditioned vision) and enters the
+  transformer encoder as one more token (linear projection, learned position);
 * a learned per-camera embedding is added to the image tokens: the published model concatenates camera
   feature maps along the width with identical positions, leaving cameras to be told apart by content only;
 * sizes: ResNet-18 -> a ResNet of one GroupNorm basic block per stage (from scratch, not ImageNet weights
   with frozen BatchNorm); width 512 -> 64-128, MLP 3200 -> 4x width, 4 encoder / 7 decoder layers -> 2-4 / 2-4;
   chunk k = 100 at 50 Hz (2 s) -> k = 10-20 at the 10 Hz policy rate (1-2 s);
 * learning rate 1e-5 (published, for days of GPU) -> 1e-3 with warm-up and cosine decay in the CI/CPU
-  presets, 3e-4 on GPU: a from-scratch model trained for minutes.
+  presets, 3e-4 on GPU: a from-scratch model trained for minutes; the CI preset also drops dropout (0.1
+  elsewhere), which only slows a run of a few hundred steps.
 
 Scale: published "around 80M parameters" (ACT paper, Sec. IV); `scale_factor()` = ours / 8.0e7.
 """
@@ -44,7 +46,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from proposals.direct.base import DirectPolicy, ExecutionSpec, TrainSettings
-from proposals.direct.common import ResidualTrunk, images_to_float, sinusoidal_embedding, sinusoidal_grid_embedding
+from proposals.direct.common import (FiLM, ResidualTrunk, images_to_float, sinusoidal_embedding,
+                                     sinusoidal_grid_embedding)
 from proposals.direct.data import DataShape, ObservationWindow, TrainingBatch, WindowSpec
 
 
@@ -61,6 +64,7 @@ class ACTConfig:
     kl_weight: float = 10.0
     dropout: float = 0.1
     trunk_widths: tuple = (16, 32, 64)
+    coordinate_channels: bool = True  # CoordConv channels into the backbone (see the deviations)
     ensemble_decay: float = 0.01
     temporal_ensembling: bool = True  # False: execute each chunk open loop, re-plan every chunk_size periods
 
@@ -146,7 +150,8 @@ class ActionChunkingTransformer(DirectPolicy):
             torch.arange(config.chunk_size + 2), d)[None], persistent=False)
         self.to_latent = nn.Linear(d, 2 * config.latent_dim)
         # Policy: image tokens + [z, proprio, instruction] -> transformer encoder -> k queries -> actions.
-        self.trunk = ResidualTrunk(data_shape.image_channels, config.trunk_widths)
+        self.trunk = ResidualTrunk(data_shape.image_channels, config.trunk_widths, coordinates=config.coordinate_channels)
+        self.film = FiLM(data_shape.embedding_dim, self.trunk.out_channels)
         self.image_projection = nn.Conv2d(self.trunk.out_channels, d, 1)
         grid = (data_shape.image_height // self.trunk.downsampling, data_shape.image_width // self.trunk.downsampling)
         self.register_buffer("image_positions", sinusoidal_grid_embedding(*grid, d), persistent=False)
@@ -187,7 +192,8 @@ class ActionChunkingTransformer(DirectPolicy):
         """(B, k, 6) normalised actions from the current observation and a style variable."""
         images = images_to_float(observation.images[:, -1])  # (B, V, C, H, W)
         batch, views = images.shape[:2]
-        features = self.image_projection(self.trunk(images.flatten(0, 1)))  # (B*V, d, h, w)
+        instruction = observation.instruction_embedding.repeat_interleave(views, dim=0)
+        features = self.image_projection(self.film(self.trunk(images.flatten(0, 1)), instruction))  # (B*V, d, h, w)
         image_tokens = features.flatten(2).transpose(1, 2).reshape(batch, views, -1, features.shape[1])
         image_positions = (self.image_positions[None] + self.view_embedding).flatten(0, 1)[None]
         proprio = self.normalised_proprio(observation)[:, -1]

@@ -9,9 +9,13 @@ Owns
   "quantile" 1st/99th percentile to [-1, 1], clipped (OpenVLA);
 * `ExponentialMovingAverage`: the warm-up EMA of Diffusion Policy's `EMAModel` (decay 1 - (1 + step)^-0.75,
   capped at 0.9999);
+* `with_coordinates`: CoordConv's coordinate channels, an option of both encoders below;
 * vision encoders trained from scratch: `ResidualTrunk` (a small ResNet with GroupNorm instead of
   BatchNorm), `SpatialSoftmax` (expected keypoint coordinates), `ConvPatchStem` (the early-convolution stem
   that Octo and ViT-style models use to turn an image into patch tokens);
+* `FiLM`: feature-wise modulation x (1 + gamma(c)) + beta(c) (Perez et al. 2018), zero-initialised so that it
+  starts as the identity: how language reaches the image features (RT-1's FiLM-EfficientNet, Octo's
+  "-film" stems);
 * `TransformerBlock`: pre-norm self-attention + MLP with an explicit boolean attention mask (True = may
   attend), LayerNorm/GELU or RMSNorm/SwiGLU; `sinusoidal_embedding`, `sinusoidal_grid_embedding`.
 
@@ -55,6 +59,16 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
     if images.dtype != torch.uint8:
         raise ValueError(f"images must be uint8, got {images.dtype}")
     return images.movedim(-1, -3).to(torch.float32).mul_(2.0 / 255.0).sub_(1.0)
+
+
+def with_coordinates(images: torch.Tensor) -> torch.Tensor:
+    """(N, C, H, W) -> (N, C + 2, H, W): x and y pixel-centre coordinates in [-1, 1] appended as channels
+    (CoordConv, Liu et al. 2018), so that convolutional features carry where they are, not only what."""
+    batch, _, height, width = images.shape
+    ys = torch.linspace(-1.0, 1.0, height, device=images.device, dtype=images.dtype)
+    xs = torch.linspace(-1.0, 1.0, width, device=images.device, dtype=images.dtype)
+    grid = torch.stack([xs[None, :].expand(height, width), ys[:, None].expand(height, width)])
+    return torch.cat([images, grid[None].expand(batch, -1, -1, -1)], dim=1)
 
 
 def group_count(channels: int) -> int:
@@ -169,8 +183,11 @@ class ResidualTrunk(nn.Module):
     which keeps the full-resolution work to one convolution), then one stage per width, stride 2 from the
     second stage on."""
 
-    def __init__(self, in_channels: int, widths: tuple, blocks_per_stage: int = 1, stem_stride: int = 2):
+    def __init__(self, in_channels: int, widths: tuple, blocks_per_stage: int = 1, stem_stride: int = 2,
+                 coordinates: bool = False):
         super().__init__()
+        self.coordinates = coordinates
+        in_channels += 2 if coordinates else 0
         self.stem = nn.Sequential(nn.Conv2d(in_channels, widths[0], 3, stem_stride, 1, bias=False),
                                   nn.GroupNorm(group_count(widths[0]), widths[0]), nn.ReLU())
         blocks, previous = [], widths[0]
@@ -183,7 +200,7 @@ class ResidualTrunk(nn.Module):
         self.downsampling = stem_stride * 2 ** (len(widths) - 1)
 
     def forward(self, x):
-        return self.blocks(self.stem(x))
+        return self.blocks(self.stem(with_coordinates(x) if self.coordinates else x))
 
 
 class SpatialSoftmax(nn.Module):
@@ -214,9 +231,10 @@ class ConvPatchStem(nn.Module):
     Returns (B, h*w, token_dim) and the grid size.
     """
 
-    def __init__(self, in_channels: int, widths: tuple, token_dim: int):
+    def __init__(self, in_channels: int, widths: tuple, token_dim: int, coordinates: bool = False):
         super().__init__()
-        layers, previous = [], in_channels
+        self.coordinates = coordinates
+        layers, previous = [], in_channels + (2 if coordinates else 0)
         for width in widths:
             layers += [nn.Conv2d(previous, width, 3, 2, 1), nn.GroupNorm(group_count(width), width), nn.ReLU()]
             previous = width
@@ -225,8 +243,25 @@ class ConvPatchStem(nn.Module):
         self.downsampling = 2 ** len(widths)
 
     def forward(self, x):
-        grid = self.project(self.convolutions(x))
+        grid = self.project(self.convolutions(with_coordinates(x) if self.coordinates else x))
         return grid.flatten(2).transpose(1, 2), tuple(grid.shape[-2:])
+
+
+class FiLM(nn.Module):
+    """x * (1 + gamma(condition)) + beta(condition), per channel; `channel_dim` 1 for (N, C, ...) maps,
+    -1 for (N, L, C) tokens. Starts as the identity (zero-initialised projection)."""
+
+    def __init__(self, condition_dim: int, channels: int):
+        super().__init__()
+        self.project = nn.Linear(condition_dim, 2 * channels)
+        nn.init.zeros_(self.project.weight)
+        nn.init.zeros_(self.project.bias)
+
+    def forward(self, x: torch.Tensor, condition: torch.Tensor, channel_dim: int = 1) -> torch.Tensor:
+        gamma, beta = self.project(condition).chunk(2, dim=-1)
+        shape = [x.shape[0]] + [1] * (x.ndim - 1)
+        shape[channel_dim] = -1
+        return x * (1.0 + gamma.view(shape)) + beta.view(shape)
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:

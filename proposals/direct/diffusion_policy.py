@@ -21,18 +21,24 @@ As published (the "hybrid image" configuration):
 * AdamW, lr 1e-4, betas (0.95, 0.999), weight decay 1e-6, cosine schedule with 500 warm-up steps (gpu).
 
 Deviations, and why:
-* language: the published policy has none; the instruction embedding (384, frozen MiniLM) goes through one
-  linear layer into the global conditioning, because the semantic tasks cannot be solved without it;
+* language: the published policy has none, and the semantic tasks cannot be solved without it. The
+  instruction embedding (384, frozen MiniLM) modulates each camera's feature map by FiLM before the
+  keypoints (so a keypoint can follow "the instructed port", as RT-1's FiLM-conditioned vision does) and,
+  through one linear layer, joins the global conditioning;
 * sizes: trunk widths, keypoints, U-Net widths (published (512, 1024, 2048), step embedding 128) scaled down to
   what trains on this hardware; ResNet-18 replaced by a ResNet of 1 basic block per stage;
 * proprio (wrench, pose, time, stage) is z-scored instead of min/max-scaled (any affine map is equivalent
   for a learned first layer; z-scoring is robust to the wrench's rare spikes);
 * the CI/CPU presets train with a larger learning rate and shorter warm-up (minutes of CPU, not days of GPU);
+* the CI preset predicts the clean action sequence (`prediction_type="sample"`, the released code's other
+  switch) instead of the noise: with epsilon prediction a sub-minute CPU run does not get its samples precise
+  enough to beat a mean-action predictor (measured on the synthetic task: held-out MSE 2x the mean
+  predictor's after 700 steps, against 0.4-0.5x with sample prediction); the cpu and gpu presets keep epsilon;
 * the loss covers padded actions at episode ends, as the published sampler (edge padding) does.
 
-Scale: published ~ 2.6e8 parameters: the U-Net at (512, 1024, 2048) with 2 x 137-D observation features
-and a 128-D step embedding, built by this module on the meta device (2.39e8), plus two ResNet-18 trunks
-(11.2e6 each). Our `parameter_count()` / 2.6e8 is the scale factor (`scale_factor()`).
+Scale: published ~ 2.78e8 parameters: the U-Net at (512, 1024, 2048) with 2 x 137-D observation features
+(2 cameras x 64 + 9 low-dim) and a 128-D step embedding, built by this module on the meta device (2.556e8),
+plus two ResNet-18 trunks (11.2e6 each). `scale_factor()` = our `parameter_count()` / 2.78e8.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from proposals.direct.base import DirectPolicy, ExecutionSpec, TrainSettings
-from proposals.direct.common import ResidualTrunk, SpatialSoftmax, images_to_float, sinusoidal_embedding
+from proposals.direct.common import FiLM, ResidualTrunk, SpatialSoftmax, images_to_float, sinusoidal_embedding
 from proposals.direct.data import DataShape, ObservationWindow, TrainingBatch, WindowSpec
 from proposals.direct.diffusion import NoiseSchedule, ddim_step, ddim_timesteps
 
@@ -156,22 +162,23 @@ class ConditionalUnet1D(nn.Module):
 
 
 class KeypointImageEncoder(nn.Module):
-    """One camera: ResNet trunk -> spatial-softmax keypoints -> linear features."""
+    """One camera: ResNet trunk -> FiLM by the instruction -> spatial-softmax keypoints -> linear features."""
 
-    def __init__(self, widths: tuple, keypoints: int, feature_dim: int, in_channels: int):
+    def __init__(self, widths: tuple, keypoints: int, feature_dim: int, in_channels: int, instruction_dim: int):
         super().__init__()
         self.trunk = ResidualTrunk(in_channels, widths)
+        self.film = FiLM(instruction_dim, self.trunk.out_channels)
         self.keypoints = SpatialSoftmax(self.trunk.out_channels, keypoints)
         self.project = nn.Linear(2 * keypoints, feature_dim)
 
-    def forward(self, images):
-        return self.project(self.keypoints(self.trunk(images)))
+    def forward(self, images, instruction):
+        return self.project(self.keypoints(self.film(self.trunk(images), instruction)))
 
 
 class DiffusionPolicy(DirectPolicy):
     name = "dp"
     config_class = DiffusionPolicyConfig
-    original_parameters = 2.6e8
+    original_parameters = 2.78e8
     original_description = ("Diffusion Policy CNN, hybrid image config: U-Net (512, 1024, 2048) + 2 ResNet-18 "
                             "(counted by this module at those sizes on the meta device, plus 2 x 11.2M)")
 
@@ -181,7 +188,8 @@ class DiffusionPolicy(DirectPolicy):
                           round(data_shape.image_width * config.crop_fraction))
         self.image_encoders = nn.ModuleList([
             KeypointImageEncoder(config.trunk_widths, config.keypoints, config.image_feature_dim,
-                                 data_shape.image_channels) for _ in range(data_shape.views)])
+                                 data_shape.image_channels, data_shape.embedding_dim)
+            for _ in range(data_shape.views)])
         self.language = nn.Linear(data_shape.embedding_dim, config.language_feature_dim)
         per_step = data_shape.views * config.image_feature_dim + data_shape.proprio_dim
         condition_dim = config.observation_horizon * per_step + config.language_feature_dim
@@ -222,10 +230,11 @@ class DiffusionPolicy(DirectPolicy):
         """(B, condition_dim): per step [camera features..., proprio], both steps, then the language feature."""
         images = images_to_float(observation.images)  # (B, To, V, C, H, W)
         batch, horizon = images.shape[:2]
+        instruction = observation.instruction_embedding.repeat_interleave(horizon, dim=0)
         per_view = []
         for view, encoder in enumerate(self.image_encoders):
             frames = self._crop(images[:, :, view].flatten(0, 1), crop_generator)
-            per_view.append(encoder(frames).view(batch, horizon, -1))
+            per_view.append(encoder(frames, instruction).view(batch, horizon, -1))
         per_step = torch.cat(per_view + [self.normalised_proprio(observation)], dim=-1)
         return torch.cat([per_step.flatten(1), self.language(observation.instruction_embedding)], dim=-1)
 

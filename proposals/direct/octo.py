@@ -12,8 +12,10 @@ As published:
   so readouts only read (`TokenLayout.attention_mask`). Observation tokens of padded timesteps (before an
   episode's first step) are hidden from every query;
 * observation tokens: each camera through an early-convolution stem (Octo's SmallStem: strided 3x3
-  convolutions with GroupNorm, then a patch projection), a linear map to the token width, learned
-  positions per group and timestep; readout tokens are learned positions only;
+  convolutions with GroupNorm, then a patch projection), FiLM-conditioned on the instruction (the stem's
+  `use_film` option of the released code, its "small-stem-16-film" encoder; the released checkpoints leave
+  it off, here it is on in every preset because from-scratch training has no pre-trained grounding to lean
+  on), learned positions per group and timestep; readout tokens are learned positions only;
 * pre-LayerNorm ViT blocks (GELU MLP), a final LayerNorm, the readout embedding (mean over the readout
   tokens of a timestep) conditions the action head;
 * the diffusion action head: an MLP-ResNet (LayerNorm, Dense 4x, swish, Dense, residual; 3 blocks) over
@@ -36,7 +38,12 @@ Deviations, and why:
   observation;
 * sizes: Octo-Base (width 768, 12 layers, 12 heads; 93M) -> width 64-256, 2-6 layers; head width 256 ->
   128-256; images 256/128 px -> 32/64 px with a 4-8x smaller token grid;
-* the CI/CPU presets train minutes with learning rate 1e-3 (published 3e-4, batch 2048, 300k steps).
+* the CI/CPU presets train minutes with learning rate 1e-3 to 2e-3 (published 3e-4, batch 2048, 300k steps);
+* the CI preset's head predicts the clean chunk (`prediction_type="sample"`; the same DDPM sampler, fed the
+  noise that the clean estimate implies) and draws 4 diffusion times per example (Octo's
+  n_diffusion_samples): with epsilon prediction a sub-minute CPU run leaves the 20-step ancestral sampler
+  far from the data (held-out MSE 6x the mean-action predictor's, measured on the synthetic task). The
+  cpu and gpu presets predict the noise, as published.
 
 Scale: Octo-Base has 93M parameters (Octo paper); `scale_factor()` = ours / 9.3e7.
 """
@@ -51,7 +58,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from proposals.direct.base import DirectPolicy, ExecutionSpec, TrainSettings
-from proposals.direct.common import ConvPatchStem, TransformerBlock, images_to_float
+from proposals.direct.common import ConvPatchStem, FiLM, TransformerBlock, images_to_float
 from proposals.direct.data import DataShape, ObservationWindow, TrainingBatch, WindowSpec
 from proposals.direct.diffusion import NoiseSchedule, ddpm_step
 
@@ -69,6 +76,8 @@ class OctoConfig:
     mlp_ratio: float = 4.0
     dropout: float = 0.0
     stem_widths: tuple = (16, 32, 64)
+    coordinate_channels: bool = True  # CoordConv channels into the stems (see the deviations)
+    use_film: bool = True  # FiLM the patch tokens by the instruction (Octo's "small-stem-16-film" option)
     task_tokens: int = 4
     readout_tokens: int = 1
     diffusion_steps: int = 20
@@ -175,11 +184,14 @@ class Octo(DirectPolicy):
     def __init__(self, config: OctoConfig, data_shape: DataShape):
         super().__init__(config, data_shape, proprio_normalisation="mean_std", action_normalisation="mean_std")
         d = config.token_dim
-        self.stems = nn.ModuleList([ConvPatchStem(data_shape.image_channels, config.stem_widths, d)
+        self.stems = nn.ModuleList([ConvPatchStem(data_shape.image_channels, config.stem_widths, d,
+                                                  coordinates=config.coordinate_channels)
                                     for _ in range(data_shape.views)])
         grid_tokens = ((data_shape.image_height // self.stems[0].downsampling)
                        * (data_shape.image_width // self.stems[0].downsampling))
         self.image_tokens_per_view = grid_tokens
+        self.films = nn.ModuleList([FiLM(data_shape.embedding_dim, d) for _ in range(data_shape.views)]
+                                   if config.use_film else [])
         observation_tokens = data_shape.views * grid_tokens + 1  # + the proprio token
         self.layout = TokenLayout.build(config.task_tokens, observation_tokens, config.readout_tokens, config.window)
         self.task_projection = nn.Linear(data_shape.embedding_dim, config.task_tokens * d)
@@ -212,8 +224,13 @@ class Octo(DirectPolicy):
         c = self.config
         images = images_to_float(observation.images)  # (B, W, V, C, H, W)
         batch, window = images.shape[:2]
-        view_tokens = [stem(images[:, :, view].flatten(0, 1))[0].view(batch, window, self.image_tokens_per_view, -1)
-                       for view, stem in enumerate(self.stems)]
+        instruction = observation.instruction_embedding.repeat_interleave(window, dim=0)
+        view_tokens = []
+        for view, stem in enumerate(self.stems):
+            tokens = stem(images[:, :, view].flatten(0, 1))[0]  # (B*W, n, d)
+            if c.use_film:
+                tokens = self.films[view](tokens, instruction, channel_dim=-1)
+            view_tokens.append(tokens.view(batch, window, self.image_tokens_per_view, -1))
         proprio = self.proprio_projection(self.normalised_proprio(observation))[:, :, None]
         observation_tokens = torch.cat(view_tokens + [proprio], dim=2) + self.observation_positions
         readout_tokens = self.readout_positions.expand(batch, -1, -1, -1)
@@ -276,7 +293,7 @@ class Octo(DirectPolicy):
 
 PRESETS = {
     "ci": (OctoConfig(token_dim=64, layers=2, heads=4, stem_widths=(8, 16, 32), head_hidden_dim=128,
-                      diffusion_samples=16),
+                      diffusion_samples=4, prediction_type="sample"),
            TrainSettings(steps=600, batch_size=64, learning_rate=2e-3, weight_decay=0.1, schedule="rsqrt",
                          warmup_steps=100, grad_clip_norm=1.0, validate_every=100, validation_windows=128,
                          final_validation_windows=512)),

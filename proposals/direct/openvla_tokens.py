@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from proposals.direct.base import DirectPolicy, ExecutionSpec, TrainSettings
-from proposals.direct.common import ConvPatchStem, TransformerBlock, images_to_float
+from proposals.direct.common import ConvPatchStem, FiLM, TransformerBlock, images_to_float
 from proposals.direct.data import DataShape, ObservationWindow, TrainingBatch, WindowSpec
 
 
@@ -56,6 +56,8 @@ class OpenVLAConfig:
     mlp_ratio: float = 8.0 / 3.0  # SwiGLU hidden = 8/3 of the width (Llama's ratio)
     dropout: float = 0.0
     stem_widths: tuple = (16, 32, 64)
+    coordinate_channels: bool = True  # CoordConv channels into the patch stem (see the deviations)
+    use_film: bool = True  # FiLM the patch features by the instruction's mean word embedding (OpenVLA-OFT+)
 
     def __post_init__(self):
         object.__setattr__(self, "stem_widths", tuple(self.stem_widths))
@@ -96,8 +98,9 @@ class OpenVLATokens(DirectPolicy):
         super().__init__(config, data_shape, proprio_normalisation="mean_std", action_normalisation="quantile")
         d = config.token_dim
         self.tokenizer = ActionTokenizer(config.bins)
-        self.stem = ConvPatchStem(data_shape.image_channels, config.stem_widths, d)
+        self.stem = ConvPatchStem(data_shape.image_channels, config.stem_widths, d, coordinates=config.coordinate_channels)
         self.projector = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
+        self.film = FiLM(d, d) if config.use_film else None
         patches = ((data_shape.image_height // self.stem.downsampling)
                    * (data_shape.image_width // self.stem.downsampling))
         self.image_token_count = data_shape.views * patches
@@ -127,8 +130,12 @@ class OpenVLATokens(DirectPolicy):
         images = images_to_float(observation.images[:, -1])  # (B, V, C, H, W)
         batch = images.shape[0]
         patches = self.projector(self.stem(images.flatten(0, 1))[0]).reshape(batch, self.image_token_count, -1)
-        proprio = self.proprio_projection(self.normalised_proprio(observation)[:, -1])[:, None]
         words = self.word_embedding(observation.instruction_tokens)
+        if self.film is not None:
+            present = (observation.instruction_tokens != 0).unsqueeze(-1).to(words.dtype)
+            language = (words * present).sum(1) / present.sum(1).clamp(min=1.0)
+            patches = self.film(patches, language, channel_dim=-1)
+        proprio = self.proprio_projection(self.normalised_proprio(observation)[:, -1])[:, None]
         tokens = torch.cat([patches, proprio, words, self.begin_action.expand(batch, -1, -1)], dim=1)
         visible = torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
         visible[:, self.image_token_count + 1:self.image_token_count + 1 + words.shape[1]] = \

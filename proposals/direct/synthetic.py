@@ -4,13 +4,17 @@ Owns `SyntheticTask` (its geometry and expert gains), `generate_episodes` and `w
 produces exactly the `proposals.direct.data` format, so every policy, the trainer and the runner can be
 tested before the real demonstrations exist, on a task that needs both vision and language:
 
-* the scene: `squares` coloured ports (distinct colours drawn from four) at random, well-separated places in
+* the scene: one port of each of `colours` (red, green, blue by default) at random, well-separated places in
   a square workspace; the end effector (EE) starts at a random place above it with a small tilt;
+* each layout is used `targets_per_layout` times, instructed to a different port each time (the paired
+  "same geometry, different instruction" design of the semantic tables), so images alone cannot tell the
+  action;
 * the instruction names the colour of one port ("insert the peg into the red port", three phrasings); its
   embedding is a fixed random unit vector per colour plus a smaller one per phrasing (a frozen embedding model
   maps paraphrases close together), its tokens index a 20-word vocabulary;
-* cameras: an overview of the whole workspace (ports, and the EE as a white dot) and a wrist view centred on
-  the EE at 2.5x zoom; the depth channel is the distance from each camera (ports stand 20 mm proud);
+* cameras: an overview of the whole workspace (ports, and the EE as a white dot) and a wide wrist view
+  centred on the EE (every port stays in view, offset from the image centre as it is from the EE); the
+  depth channel is the distance from each camera (ports stand 20 mm proud);
 * proprio: wrench (a contact force once the peg is below the port's mouth, plus sensor noise), TCP pose,
   time in trial, committed stage (1 once the EE has been aligned over the target);
 * the expert: move laterally toward the instructed port (proportional, `gain`, under a speed limit), hold
@@ -44,12 +48,13 @@ _EMBEDDING_SEED = 384  # the "embedding model" is fixed, whatever the data seed
 @dataclasses.dataclass(frozen=True)
 class SyntheticTask:
     image_size: int = 32
-    squares: int = 3
-    episode_steps: int = 20
+    colours: tuple = ("red", "green", "blue")  # one port of each, shuffled places; COLOURS has a fourth
+    targets_per_layout: int = 3  # episodes per port layout, each to a different port (paired instructions)
+    episode_steps: int = 14
     workspace_half_width_m: float = 0.05
-    port_half_width_m: float = 0.007
-    min_port_separation_m: float = 0.03
-    wrist_view_half_width_m: float = 0.02
+    port_half_width_m: float = 0.012
+    min_port_separation_m: float = 0.035
+    wrist_view_half_width_m: float = 0.1  # wide: every port stays in view, seen relative to the EE
     gain: float = 0.5  # lateral and height: fraction of the remaining error per policy period
     max_lateral_step_m: float = 0.01  # the expert's speed limit (10 cm/s at 10 Hz)
     hover_height_m: float = 0.02  # above the port's mouth (z = 0)
@@ -57,15 +62,19 @@ class SyntheticTask:
     descent_per_step_m: float = 0.004
     insertion_depth_m: float = 0.012
     tilt_gain: float = 0.25
-    initial_tilt_rad: float = 0.05
+    initial_tilt_rad: float = 0.02
     execution_noise_m: float = 0.0015
     contact_stiffness_n_per_m: float = 800.0
     wrench_noise: float = 0.05
     policy_rate_hz: float = 10.0
 
     def __post_init__(self):
-        if not 1 <= self.squares <= len(COLOURS):
-            raise ValueError(f"SyntheticTask.squares must be in [1, {len(COLOURS)}], got {self.squares}")
+        object.__setattr__(self, "colours", tuple(self.colours))
+        if not (self.colours and set(self.colours) <= set(COLOURS) and len(set(self.colours)) == len(self.colours)):
+            raise ValueError(f"SyntheticTask.colours must be distinct names from {tuple(COLOURS)}, got {self.colours}")
+        if not 1 <= self.targets_per_layout <= len(self.colours):
+            raise ValueError(f"SyntheticTask.targets_per_layout must be in [1, {len(self.colours)}], "
+                             f"got {self.targets_per_layout}")
         if self.image_size < 8 or self.episode_steps < 2:
             raise ValueError(f"SyntheticTask needs image_size >= 8 and episode_steps >= 2, got {self}")
 
@@ -115,16 +124,15 @@ def _render(task: SyntheticTask, centre_xy, half_width_m, camera_height_m, ports
 def _place_ports(task: SyntheticTask, rng) -> np.ndarray:
     limit = task.workspace_half_width_m - task.port_half_width_m - 0.003
     while True:
-        ports = rng.uniform(-limit, limit, size=(task.squares, 2))
-        gaps = np.linalg.norm(ports[:, None] - ports[None, :], axis=-1) + np.eye(task.squares)
+        ports = rng.uniform(-limit, limit, size=(len(task.colours), 2))
+        gaps = np.linalg.norm(ports[:, None] - ports[None, :], axis=-1) + np.eye(len(task.colours))
         if gaps.min() >= task.min_port_separation_m:
             return ports
 
 
-def generate_episode(task: SyntheticTask, rng: np.random.Generator) -> Episode:
-    ports = _place_ports(task, rng)
-    colours = list(rng.permutation(list(COLOURS))[:task.squares])
-    target_index = int(rng.integers(task.squares))
+def generate_episode(task: SyntheticTask, rng: np.random.Generator, ports: np.ndarray, target_index: int) -> Episode:
+    """One expert episode in a given port layout, instructed to the port `target_index`."""
+    colours = list(task.colours)
     _, embedding, tokens = instruction(colours[target_index], int(rng.integers(len(PHRASINGS))))
     target = ports[target_index]
     position = np.concatenate([rng.uniform(-task.workspace_half_width_m, task.workspace_half_width_m, 2),
@@ -163,8 +171,15 @@ def generate_episode(task: SyntheticTask, rng: np.random.Generator) -> Episode:
 
 
 def generate_episodes(task: SyntheticTask, count: int, seed: int) -> list[Episode]:
+    """`count` episodes; each port layout serves `targets_per_layout` consecutive episodes with different
+    instructed ports (and start states), so the same images call for different actions."""
     rng = np.random.default_rng(seed)
-    return [generate_episode(task, rng) for _ in range(count)]
+    episodes = []
+    while len(episodes) < count:
+        ports = _place_ports(task, rng)
+        for target_index in rng.permutation(len(task.colours))[:task.targets_per_layout]:
+            episodes.append(generate_episode(task, rng, ports, int(target_index)))
+    return episodes[:count]
 
 
 def write_synthetic_shards(directory, *, train_episodes: int, val_episodes: int, seed: int,
