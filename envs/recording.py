@@ -315,7 +315,7 @@ def _validate_single(params: TaskParams, records: SampleRecord):
 def record_trial(path, env: InsertionEnv, params: TaskParams, records: SampleRecord, outcome: Outcome | None = None,
                  *, options: RecordingOptions = RecordingOptions(), recording_id: str | None = None,
                  renderer_factory: Callable = mujoco.Renderer) -> RecordingSummary:
-    """Write one trial (`env.rollout(params, key, source)`'s records and outcome) to the `.rrd` file `path`.
+    """Write one trial (`envs.rollout.rollout(env, params, key, source)`'s records and outcome) to the `.rrd` file `path`.
 
     `renderer_factory(model, height=, width=)` makes the offscreen renderer (`mujoco.Renderer`; a parameter
     so that a caller can bring another one, and a test a failing one). Returns what was written. The wrench
@@ -333,7 +333,9 @@ def record_trial(path, env: InsertionEnv, params: TaskParams, records: SampleRec
 
     model = c_model_with_params(env, params)
     time_dtype = np.asarray(params.port_pos).dtype
-    ports = np.asarray(jax.vmap(lambda t: env.port_positions(params, t))(times_s.astype(time_dtype)))
+    # Every port slot, then the collider (invisible) on the port it stood on in each sample
+    ports = np.asarray(jax.vmap(lambda t, active: env.mocap_positions(params, t, active))(
+        times_s.astype(time_dtype), np.asarray(records.active_port, np.int32)))
     qpos = joint_coordinates(records.pose)
     positions, quaternions = body_poses(model, qpos, ports)
 

@@ -13,13 +13,23 @@ The scene, in metres, z up, the insertion direction -z:
 * The **connector**, welded to the carrier: a box peg with a wrist site at its top face, where a MuJoCo
   force and torque sensor read what a flange-mounted F/T sensor reads (the connector's weight and every
   contact force on it).
-* **Ports**: each a mocap body (so a fixture can move mid-trial) holding a square hole in a block of boxes:
-  four walls, a floor, and with `chamfered` a 45-degree bevel on each rim (a lowered wall, an upper wall set
-  back by the chamfer, and a tilted box whose face is the bevel). MJX collides box-box well; it has no
-  cylinder-box pair, so every collision geom is a box.
+* **Ports**: `num_ports` slots, each a mocap body (so a fixture can move mid-trial) holding a rectangular
+  hole in a block of boxes: four walls, a floor, and with `chamfered` a 45-degree bevel on each rim (a lowered
+  wall, an upper wall set back by the chamfer, and a tilted box whose face is the bevel). These are what the
+  cameras see; they do not collide.
+* **The collider**: one more port of collision boxes (invisible), a mocap body that the environment puts,
+  with that port's geometry, on the port nearest the connector (`envs.insertion`). Ports stand at least two
+  block widths apart, so the connector can touch at most one of them, and it changes ports only where it is
+  far from both: the physics is that of every port colliding, at the cost of one (52 box-box contact slots,
+  not 52 per port). MJX collides box-box well; it has no cylinder-box pair, so every collision geom is a box.
 
-Per instance (batched by `envs.model.instance_model`): hole half-widths (clearance and shape), hole depth,
-chamfer size, port positions, colours and the material. Only the counts (`num_ports`, `chamfered`) change
+Two cameras (`camera_mounts`): `overview`, fixed in the world in front of the port line, framing every
+port with a margin for fixture shifts; `wrist`, on the carrier, looking past the connector at the mouth
+below its tip. `envs.camera` renders both in JAX; C MuJoCo's renderer shows the same views.
+
+Per instance (batched by `envs.model.instance_model`): hole half-widths (clearance, shape, and the part's
+fit), hole depth, chamfer size, port positions, colours, which slots hold a port, and the connector's
+material (its contact, its fit, its colour and finish). Only the counts (`num_ports`, `chamfered`) change
 the compiled model.
 """
 
@@ -34,24 +44,33 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class Material:
-    """Contact properties of the socket/connector pair, and what the part tolerates."""
+    """The connector's material: its contact with the socket, its fit in it, how it looks, what it tolerates."""
 
     name: str
     friction: float  # sliding friction coefficient
     solref_timeconst_s: float  # contact softness: MuJoCo solref time constant (>= 2 timesteps)
     solimp_dmin: float  # impedance at zero penetration (MuJoCo solimp[0]); lower is softer at first touch
     solimp_width_m: float  # penetration over which the impedance ramps up to 0.99
-    rgba: tuple
-    force_limit_n: float  # the part's own admissible lateral force (semantic material family)
+    rgba: tuple  # the connector's colour
+    specular: float  # its finish for the cameras: 0 matte to 1 polished
+    force_limit_n: float  # the part's admissible contact force |F| (N): above it the part is damaged
+    interference_m: float  # its fit: the socket is this much narrower than the connector across x (a press fit)
 
 
-# Contact softness is chosen so that working loads (a few N to tens of N) rest at micrometres of
+# Contact softness is chosen so that working loads (a few N to tens of N) rest well above a micrometre of
 # penetration: MJX's box-box clipping drops contact points shallower than 1e-6 m (absolute thresholds in
-# mjx/_src/collision_convex.py), so a stiffer contact that C MuJoCo holds at 0.1 um chatters in MJX.
+# mjx/_src/collision_convex.py), so a stiffer contact that C MuJoCo holds at 0.1 um chatters in MJX. The
+# price is soft surfaces: measured on the twin, a press on the port floor yields 0.02 mm at 48 N (rubber),
+# 0.19 mm at 31 N (metal) and 0.33 mm at 17 N (plastic); a missed-hole press on the rim top ~0.15-0.18 mm. The
+# press fit (`interference_m`) is held by that softness: the walls yield elastically, the squeeze is their
+# normal force and friction on it is what an insertion must push through. The three are calibrated so that
+# each needs its own compliance (README, "Material-conditioned compliance"): rubber tolerates little force
+# and needs a soft lateral schedule on the chamfer; metal is a tight fit that needs a stiff axial push;
+# plastic lies between. Order: the language's (`envs.language.MATERIALS`: rubber, plastic, metal).
 MATERIALS = (
-    Material("rigid_plastic", 0.30, 0.004, 0.50, 0.0020, (0.85, 0.85, 0.80, 1.0), 15.0),
-    Material("metal", 0.20, 0.004, 0.40, 0.0010, (0.60, 0.62, 0.66, 1.0), 25.0),
-    Material("soft_rubber", 0.80, 0.010, 0.95, 0.0020, (0.20, 0.20, 0.22, 1.0), 8.0),
+    Material("soft_rubber", 0.80, 0.010, 0.95, 0.0020, (0.20, 0.20, 0.22, 1.0), 0.05, 3.5, 0.0),
+    Material("rigid_plastic", 0.30, 0.020, 0.30, 0.0020, (0.85, 0.85, 0.80, 1.0), 0.25, 6.5, 0.00005),
+    Material("metal", 0.30, 0.020, 0.50, 0.0020, (0.60, 0.62, 0.66, 1.0), 0.90, 40.0, 0.00008),
 )
 MATERIAL_NAMES = tuple(m.name for m in MATERIALS)
 
@@ -113,10 +132,77 @@ class SceneConfig:
     def geoms_per_port(self) -> int:
         return 13 if self.chamfered else 5
 
+    @property
+    def collider_mocap(self) -> int:
+        """The collider's mocap index: after the `num_ports` port slots."""
+        return self.num_ports
+
     def default_port_positions(self) -> np.ndarray:
         """(num_ports, 3): ports on a line along x, centred on the origin, top faces at z = 0."""
         offsets = (np.arange(self.num_ports) - (self.num_ports - 1) / 2) * self.port_spacing_m
         return np.stack([offsets, np.zeros(self.num_ports), np.zeros(self.num_ports)], axis=1)
+
+
+class CameraMount(NamedTuple):
+    """A `<camera>` of the scene: MuJoCo's convention, looking along its own -z with +y up."""
+
+    name: str
+    body: str  # "world", or the body it rides on
+    pos: tuple  # (3,) m, in that body's frame
+    xyaxes: tuple  # (6,) its right (+x) and up (+y) axes in that body's frame
+    fovy_deg: float  # vertical field of view
+
+
+# The overview camera stands in front of the port line (-y) and looks down at it at this elevation, just
+# far enough back that every port's block, shifted by up to the margin in x and y, lies inside a square
+# image (a wider image sees more on the sides).
+OVERVIEW_ELEVATION_DEG = 60.0
+OVERVIEW_FOVY_DEG = 40.0
+OVERVIEW_MARGIN_M = 0.010
+# The wrist camera: on a bracket 25 mm to the -x and -y of the connector and 40 mm above its tip, aimed
+# just in front of and 2 mm below the tip, where the mouth lies between hovering (4 mm above it) and full
+# depth (4.5 mm below it). Seen diagonally, a fixture shift along x or along y moves the port's near corner
+# and rims by the same number of pixels, beside the connector's two lit faces; the field spans about 21 mm
+# at the mouth (the block is 24 mm wide), so 2 mm is about 5 pixels at 64 x 64 (measured in the tests).
+WRIST_CAMERA_POS_M = (-0.025, -0.025, 0.040)
+WRIST_CAMERA_TARGET_M = (-0.002, -0.002, -0.002)
+WRIST_FOVY_DEG = 22.0
+
+
+def _look_at_xyaxes(position, target, up) -> tuple:
+    """MuJoCo `xyaxes` of a camera at `position` looking at `target`, with `up` as near its +y as it goes."""
+    forward = np.asarray(target, float) - np.asarray(position, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.asarray(up, float))
+    right /= np.linalg.norm(right)
+    return tuple(np.concatenate([right, np.cross(right, forward)]).tolist())
+
+
+def camera_mounts(config: "SceneConfig") -> tuple:
+    """(overview, wrist) `CameraMount`s for this scene. The overview's distance follows the port layout."""
+    elevation = math.radians(OVERVIEW_ELEVATION_DEG)
+    tan_half = math.tan(math.radians(OVERVIEW_FOVY_DEG) / 2)
+    back = np.array([0.0, -math.cos(elevation), math.sin(elevation)])  # from the aim point (origin) to the camera
+    up = np.array([0.0, math.sin(elevation), math.cos(elevation)])
+    # Every corner of every block, shifted by the margin in x and y: a point p is inside a square image
+    # when max(|p . x|, |p . up|) <= (distance - p . back) tan_half, so the nearest such distance is exact.
+    reach = config.block_half_width_m + OVERVIEW_MARGIN_M
+    bottom = -(config.max_hole_depth_m + config.floor_thickness_m)
+    corners = np.array([[x, y, z] for x in (-reach, reach) for y in (-reach, reach) for z in (0.0, bottom)])
+    points = (config.default_port_positions()[:, None, :] + corners[None]).reshape(-1, 3)
+    distance = float(np.max(points @ back + np.maximum(np.abs(points[:, 0]), np.abs(points @ up)) / tan_half))
+    target = np.zeros(3)
+    position = target + distance * back
+    overview = CameraMount("overview", "world", tuple(position.tolist()),
+                           _look_at_xyaxes(position, target, (0, 0, 1)), OVERVIEW_FOVY_DEG)
+    wrist = CameraMount("wrist", "carrier", WRIST_CAMERA_POS_M,
+                        _look_at_xyaxes(WRIST_CAMERA_POS_M, WRIST_CAMERA_TARGET_M, (0, 0, 1)), WRIST_FOVY_DEG)
+    return overview, wrist
+
+
+def _camera_line(mount: CameraMount, indent: str) -> str:
+    return (f'{indent}<camera name="{mount.name}" pos="{_fmt(mount.pos)}" xyaxes="{_fmt(mount.xyaxes)}"'
+            f' fovy="{mount.fovy_deg:.9g}"/>')
 
 
 class PortBoxes(NamedTuple):
@@ -210,6 +296,7 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
     solimp = f"{material.solimp_dmin:.6g} 0.99 {material.solimp_width_m:.6g}"
     friction = f"{material.friction:.6g} 0.005 0.0001"
     L = config.block_half_width_m
+    overview_camera, wrist_camera = camera_mounts(config)
     lines = [
         '<mujoco model="paco_connector_insertion">',
         f'  <option timestep="{config.timestep_s}" integrator="implicitfast" cone="pyramidal" solver="Newton"'
@@ -224,18 +311,18 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
         '  <asset>',
         '    <texture name="grid" type="2d" builtin="checker" rgb1=".35 .38 .42" rgb2=".30 .33 .37" width="64" height="64"/>',
         '    <material name="table" texture="grid" texrepeat="8 8"/>',
-        '    <material name="connector" rgba=".15 .15 .15 1"/>',
         '  </asset>',
         '  <default>',
         f'    <geom type="box" friction="{friction}" solref="{solref}" solimp="{solimp}" condim="3"/>',
         '  </default>',
         '  <worldbody>',
         '    <light pos="0 -0.2 0.4" dir="0 0.4 -1" directional="false"/>',
-        '    <camera name="overview" pos="0.12 -0.16 0.12" xyaxes="0.8 0.6 0 -0.3 0.4 0.866"/>',
+        _camera_line(overview_camera, "    "),
         f'    <geom name="table" type="plane" size="0.3 0.3 0.01" pos="0 0 {-config.max_hole_depth_m - config.floor_thickness_m:.6g}"'
         ' material="table" contype="0" conaffinity="0"/>',
         f'    <body name="carrier" pos="0 0 {HOME_TIP_HEIGHT_M}" gravcomp="1">',
         f'      <inertial pos="0 0 {config.peg_length_m}" mass="{config.carrier_mass_kg}" diaginertia="1e-3 1e-3 1e-3"/>',
+        _camera_line(wrist_camera, "      "),
     ]
     for axis, name in enumerate("xyz"):
         vec = ["0", "0", "0"]
@@ -250,7 +337,7 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
     lines += [
         '      <body name="connector">',
         f'        <geom name="peg" size="{a} {a} {config.peg_length_m / 2}" pos="0 0 {config.peg_length_m / 2}"'
-        f' mass="{config.connector_mass_kg}" material="connector" contype="1" conaffinity="0"/>',
+        f' mass="{config.connector_mass_kg}" rgba="{_fmt(material.rgba)}" contype="1" conaffinity="0"/>',
         f'        <site name="wrist" pos="0 0 {config.peg_length_m}" size="0.002"/>',
         '        <site name="tip" pos="0 0 0" size="0.001"/>',
         '      </body>',
@@ -259,14 +346,19 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
     positions = config.default_port_positions()
     boxes = port_geometry(half, half, hole_depth_m, chamfer_m, block_half=L,
                           floor_thickness=config.floor_thickness_m, chamfered=config.chamfered)
-    for p in range(config.num_ports):
-        rgba = _fmt(PORT_COLOURS[p])
-        lines.append(f'    <body name="port{p}" mocap="true" pos="{_fmt(positions[p])}">')
+    def port_body(name, position, rgba, collides):
+        # A visual port slot never collides; the collider is the one port of collision boxes, invisible.
+        contact = 'contype="0" conaffinity="1" group="3"' if collides else 'contype="0" conaffinity="0"'
+        lines.append(f'    <body name="{name}" mocap="true" pos="{_fmt(position)}">')
         for g in range(config.geoms_per_port):
-            lines.append(f'      <geom name="port{p}_g{g}" pos="{_fmt(boxes.pos[g])}" size="{_fmt(boxes.size[g])}"'
-                         f' quat="{_fmt(boxes.quat[g])}" rgba="{rgba}" contype="0" conaffinity="1"/>')
-        lines.append(f'      <site name="port{p}_mouth" pos="0 0 0" size="0.001"/>')
+            lines.append(f'      <geom name="{name}_g{g}" pos="{_fmt(boxes.pos[g])}" size="{_fmt(boxes.size[g])}"'
+                         f' quat="{_fmt(boxes.quat[g])}" rgba="{rgba}" {contact}/>')
+        lines.append(f'      <site name="{name}_mouth" pos="0 0 0" size="0.001"/>')
         lines.append('    </body>')
+
+    for p in range(config.num_ports):
+        port_body(f"port{p}", positions[p], _fmt(PORT_COLOURS[p]), collides=False)
+    port_body("collider", positions[0], "0 0 0 0", collides=True)
     lines += ['  </worldbody>', '  <actuator>']
     for i, name in enumerate(["slide_x", "slide_y", "slide_z", "hinge_x", "hinge_y", "hinge_z"]):
         lines.append(f'    <position name="servo_{name}" joint="{name}" kp="{kp[i]:.6g}" kv="{kv[i]:.6g}"/>')

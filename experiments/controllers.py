@@ -1,23 +1,23 @@
-"""Table 1 (bottom): the classical controllers and PaCo on the same connector trials.
+"""Table 1 (bottom): the classical controllers, the nonsemantic shield and the oracle script on the same trials.
 
 Owns `ControllerSettings`, the matched-trial scheme (`trial_tasks`, `trial_keys`, `item_of`), the sweep
 (`controller_manifest`, `open_controller_sweep`, `run_sweep`), the table (`controller_table`) and `run`.
 
 Matched trials: instance i (0..trials-1) has the same `TaskParams` and the same rollout key for every
-controller. Difficulties cycle easy, medium, hard (instance i is `DIFFICULTY_ORDER[i % 3]`; 192 trials are
-64 of each); the part's material is drawn uniformly (rigid plastic, metal, soft rubber: friction, contact
-softness and the part's own force limit differ); the instances of one difficulty are
-`envs.tasks.sample_tasks(fold_in(task key, d), count, random_material=True)` and
-the rollout key of instance i is `fold_in(rollout key, i)`, both from `jax.random.key(seed)`, so an instance
-does not depend on how the sweep is chunked. Every controller runs in one compiled batch rollout: the
-switch source `proposals.switch_source(controllers)` with a per-trial state that picks the controller.
-The sweep's items are instance-major (item t is instance t // C under controller t % C), so a chunk holds
-whole matched sets.
+controller. The instances are the semantic task families' (`envs.families`): instance i is family
+`FAMILIES[i % 3]` (binding, material, recovery) at difficulty `DIFFICULTY_ORDER[(i // 3) % 3]`, drawn from
+`envs.families.instance_rng(seed, i, TASK_PURPOSE)` alone; its rollout key is `fold_in(rollout key, i)`
+from `jax.random.key(seed)`; so an instance does not depend on how the sweep is chunked. A controller
+without language or vision binds the workcell program's port where the cell has one port (material,
+one-port recovery) and the believed port nearest the tool elsewhere. Every controller runs in one compiled
+batch rollout: the switch source `proposals.switch_source(controllers)` with a per-trial state that picks
+the controller. The sweep's items are instance-major (item t is instance t // C under controller t % C), so
+a chunk holds whole matched sets.
 
 Columns: Task, Safe and Viol. (trials with a passivity violation, the paper's column) are rates with Wilson
 95% intervals; Contract counts trials breaking any part of the Theorem 1 check; time to insert is the mean
-over successes; peak lateral force the mean over all trials; "vs PaCo" is the exact McNemar test of Task
-success against PaCo on the same instances. The paper's Table 1 bottom is printed beside ours, labelled as
+over successes; peak lateral force the mean over all trials; "vs Oracle" is the exact McNemar test of Task
+success against the oracle script (`REFERENCE`) on the same instances. The paper's Table 1 bottom is printed beside ours, labelled as
 the paper's. The table files hold no wall-clock time (timing goes to the console and `timing.json`), so a
 resumed sweep writes the same bytes as an uninterrupted one.
 """
@@ -35,33 +35,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.stats import format_p, mcnemar_exact, paired_counts, rate_with_interval
-from experiments.sweep import Sweep, open_sweep
-from experiments.tables import Table, device_description, git_revision, provenance, write_table
+from envs.insertion import EnvConfig, Failure, InsertionEnv
+from envs.rollout import make_batch_rollout
+from envs import language
+from envs.families import family_config, instance_rng, sample_instance, stack_instances
+from experiments.sweep import Sweep, code_digest, open_sweep
+from experiments.tables import device_description, provenance
+from paco_jax.reporting import (Table, format_p, git_revision, mcnemar_exact, paired_counts, rate_with_interval,
+                                write_table)
+from proposals import DISPLAY_NAMES, TABLE1_CONTROLLERS, source_names, switch_source
 
 SWEEP_NAME = "table1_bottom"
 TABLE_NAME = "table1_bottom"
 DIFFICULTY_ORDER = ("easy", "medium", "hard")
-TRIAL_SCHEME = 2  # bump when the instance/key derivation changes: old sweeps then refuse to resume
+TRIAL_SCHEME = 3  # bump when the instance/key derivation changes: old sweeps then refuse to resume
 MAX_TRIALS = 10**6
 MAX_CHUNK = 10**6
-REFERENCE = "paco"  # the paired comparison is against this controller
+REFERENCE = "oracle"  # the paired comparison is against this controller
+TASK_PURPOSE = 2  # instance_rng purpose of Table 1 (bottom) instances (the families table uses 0 and 1)
 
 # The paper's Table 1 bottom (tab:runtime, "Controller comparison, N=192 each"): Task, Safe, Viol. These are
-# the paper's reported numbers, shown for comparison only; the nonsemantic controller has no row there.
+# the paper's reported numbers, shown for comparison only. The paper's "PaCo proposals" row is its learned
+# model's ("paco-vla" here); the oracle script and the nonsemantic controller have no row there.
 PAPER_TABLE1_BOTTOM = {
     "fixed-admittance": ("0.000", "0.979", "0.000"),
     "rule-admittance": ("0.255", "1.000", "0.000"),
     "passivity-observer": ("0.250", "0.990", "0.000"),
     "energy-tank": ("0.260", "0.995", "0.000"),
     "force-scheduling": ("0.000", "0.958", "0.000"),
-    "paco": ("0.318", "0.953", "0.000"),
+    "paco-vla": ("0.318", "0.953", "0.000"),
 }
+PAPER_ROW_NAMES = {"paco-vla": "PaCo proposals (the paper's learned model)"}
 
 
 def _table1_controllers() -> tuple:
-    from proposals import TABLE1_CONTROLLERS
-
     return tuple(TABLE1_CONTROLLERS)
 
 
@@ -71,10 +78,9 @@ class ControllerSettings:
     seed: int = 2026
     controllers: tuple = None  # default: proposals.TABLE1_CONTROLLERS, in the table's order
     chunk: int = 84  # rollouts (instance x controller) per compiled batch and per saved chunk
+    env_config: object = None  # envs.insertion.EnvConfig (default: envs.families.family_config()); in the manifest
 
     def __post_init__(self):
-        from proposals import source_names
-
         if not (isinstance(self.trials, int) and 1 <= self.trials <= MAX_TRIALS):
             raise ValueError(f"controller setting trials must be an integer in [1, {MAX_TRIALS}], got {self.trials!r}")
         if not (isinstance(self.seed, int) and 0 <= self.seed <= 2**32 - 1):
@@ -93,6 +99,10 @@ class ControllerSettings:
         if len(set(controllers)) != len(controllers):
             raise ValueError(f"controller setting controllers must not repeat a name, got {list(controllers)}")
         object.__setattr__(self, "controllers", controllers)
+        if self.env_config is None:
+            object.__setattr__(self, "env_config", family_config())
+        elif not isinstance(self.env_config, EnvConfig):
+            raise ValueError(f"controller setting env_config must be an EnvConfig, got {type(self.env_config).__name__}")
 
     @property
     def items(self) -> int:
@@ -102,28 +112,18 @@ class ControllerSettings:
 # ------------------------------------------------------------------------------------------ matched trials
 
 
+def family_of(instance: int) -> str:
+    return language.FAMILIES[instance % len(language.FAMILIES)]
+
+
 def difficulty_of(instance: int) -> str:
-    return DIFFICULTY_ORDER[instance % len(DIFFICULTY_ORDER)]
+    return DIFFICULTY_ORDER[(instance // len(language.FAMILIES)) % len(DIFFICULTY_ORDER)]
 
 
 def trial_tasks(seed: int, trials: int, scene):
     """`TaskParams` of every instance (leading axis `trials`), as numpy arrays."""
-    from envs.tasks import sample_tasks
-
-    task_root = jax.random.fold_in(jax.random.key(seed), 0)
-    step = len(DIFFICULTY_ORDER)
-    levels = [(level, jax.device_get(sample_tasks(jax.random.fold_in(task_root, level),
-                                                  len(range(level, trials, step)), scene, difficulty,
-                                                  random_material=True)))
-              for level, difficulty in enumerate(DIFFICULTY_ORDER) if level < trials]
-    leaves = [jax.tree.leaves(batch) for _, batch in levels]
-    interleaved = []
-    for field, first in enumerate(leaves[0]):
-        out = np.empty((trials,) + first.shape[1:], first.dtype)
-        for (level, _), level_leaves in zip(levels, leaves):
-            out[level::step] = level_leaves[field]
-        interleaved.append(out)
-    return jax.tree.unflatten(jax.tree.structure(levels[0][1]), interleaved)
+    return stack_instances([sample_instance(instance_rng(seed, i, TASK_PURPOSE), family_of(i), difficulty_of(i),
+                                            scene=scene) for i in range(trials)])
 
 
 def trial_keys(seed: int, instances):
@@ -142,67 +142,63 @@ def item_of(instance: int, controller: int, num_controllers: int) -> int:
 
 def controller_manifest(settings: ControllerSettings) -> dict:
     """Every setting that decides the sweep's outcomes (the sweep refuses to resume if one differs)."""
-    from envs.insertion import EnvConfig
-
     return {"table": TABLE_NAME, "trial_scheme": TRIAL_SCHEME, "controllers": list(settings.controllers),
             "trials": settings.trials, "seed": settings.seed, "chunk": settings.chunk,
-            "difficulties": list(DIFFICULTY_ORDER), "env_config": repr(EnvConfig()),
+            "families": list(language.FAMILIES), "difficulties": list(DIFFICULTY_ORDER),
+            "env_config": repr(settings.env_config),
             "x64": bool(jax.config.jax_enable_x64), "platform": jax.default_backend()}
 
 
 def settings_from_manifest(manifest: dict) -> ControllerSettings:
     """The settings a stored manifest was made with (`paco view` rebuilds trials from them)."""
     try:
-        return ControllerSettings(trials=manifest["trials"], seed=manifest["seed"],
-                                  controllers=tuple(manifest["controllers"]), chunk=manifest["chunk"])
+        settings = ControllerSettings(trials=manifest["trials"], seed=manifest["seed"],
+                                      controllers=tuple(manifest["controllers"]), chunk=manifest["chunk"])
     except KeyError as missing:
         raise ValueError(f"the manifest has no field {missing}: it is not a controllers sweep") from None
+    # The environment is the default one; `view_trial.check_same_code` refuses a sweep whose recorded
+    # env_config this checkout's default does not reproduce.
+    return settings
 
 
-def open_controller_sweep(settings: ControllerSettings, out_dir, *, fresh: bool = False) -> Sweep:
-    """Open `<out_dir>/table1_bottom/` for these settings; a mismatching stored sweep fails here, before work."""
+CODE_MODULES = ("experiments.controllers", "experiments.sweep")  # besides paco_jax, envs, proposals
+
+
+def open_controller_sweep(settings: ControllerSettings, out_dir, *, fresh: bool = False,
+                          allow_code_change: bool = False) -> Sweep:
+    """Open `<out_dir>/table1_bottom/` for these settings; a mismatching stored sweep (settings or code) fails
+    here, before work."""
     return open_sweep(out_dir, SWEEP_NAME, controller_manifest(settings), items=settings.items,
-                      chunk_size=settings.chunk, fresh=fresh)
+                      chunk_size=settings.chunk, fresh=fresh, code=code_digest(CODE_MODULES),
+                      allow_code_change=allow_code_change)
 
 
 @functools.lru_cache(maxsize=2)
-def compiled_batch(controllers: tuple, record: bool = False):
+def compiled_batch(controllers: tuple, env_config, record: bool = False):
     """(env, switch source, batch rollout) for these controllers; cached so one process compiles once.
 
     `record=True` also returns every sample's record; `paco view` replays a trial's whole chunk with it,
     since a trial's contact transients depend on float rounding, which only the same program and batch
     reproduce bit for bit.
     """
-    from envs.insertion import EnvConfig, InsertionEnv
-    from envs.sharding import make_batch_rollout
-    from proposals import switch_source
-
-    env = InsertionEnv(EnvConfig())
-    switch = switch_source(list(controllers))
+    env = InsertionEnv(env_config)
+    switch = switch_source(list(controllers), env.config.shield)
     return env, switch, make_batch_rollout(env, switch, record=record)
-
-
-def switch_states(switch, params, controller_index):
-    """The switch source's state for each trial of a batch (`controller_index` int32 per trial)."""
-    from proposals import switch_state
-
-    return jax.vmap(lambda p, index: switch_state(switch, p, index))(params, controller_index)
 
 
 def rollout_items(settings: ControllerSettings, items: np.ndarray, tasks, *, record: bool = False):
     """(outcomes, records or None) of the sweep items `items`, in one call of the compiled batch."""
-    _, switch, rollout = compiled_batch(settings.controllers, record)
+    _, _, rollout = compiled_batch(settings.controllers, settings.env_config, record)
     count = len(settings.controllers)
     instances, controller_index = items // count, (items % count).astype(np.int32)
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf[instances]), tasks)
     keys = trial_keys(settings.seed, instances)
-    return rollout(params, keys, switch_states(switch, params, jnp.asarray(controller_index)))
+    return rollout(params, keys, jnp.asarray(controller_index))
 
 
 def chunk_function(settings: ControllerSettings, chunk_seconds: list):
     """`padded item indices -> outcome arrays`, for `Sweep.run`; appends each call's wall time."""
-    env, _, _ = compiled_batch(settings.controllers)
-    tasks = trial_tasks(settings.seed, settings.trials, env.config.scene)
+    tasks = trial_tasks(settings.seed, settings.trials, settings.env_config.scene)
 
     def compute(items: np.ndarray) -> dict:
         started = time.perf_counter()
@@ -225,21 +221,18 @@ def by_controller(outcomes: dict, settings: ControllerSettings) -> dict[str, dic
 # -------------------------------------------------------------------------------------------------- table
 
 
-COLUMNS = ["Controller", "N", "Task", "Safe", "Viol.", "Contract", "Time to insert (s)", "Peak lateral F (N)",
-           "Task vs PaCo: b/c, exact McNemar", "Paper Task / Safe / Viol.", "Failures"]
+COLUMNS = ["Controller", "N", "Task", "Task: binding / material / recovery", "Safe", "Viol.", "Contract",
+           "Time to insert (s)", "Peak lateral F (N)", "Task vs Oracle: b/c, exact McNemar",
+           "Paper Task / Safe / Viol.", "Failures"]
 
 
 def _failures(failure: np.ndarray) -> str:
-    from envs.insertion import Failure
-
     counts = {Failure(int(code)).name.lower(): int(np.sum(failure == code)) for code in np.unique(failure)
               if code != Failure.NONE}
     return ", ".join(f"{name} {number}" for name, number in sorted(counts.items())) or "-"
 
 
 def controller_row(name: str, outcome: dict, reference: dict | None) -> list[str]:
-    from proposals import DISPLAY_NAMES
-
     n = len(outcome["success"])
     success = np.asarray(outcome["success"], bool)
     inserted = success & np.isfinite(outcome["time_to_insert_s"])
@@ -249,7 +242,10 @@ def controller_row(name: str, outcome: dict, reference: dict | None) -> list[str
         b, c = paired_counts(success, np.asarray(reference["success"], bool))
         paired = f"{b}/{c}, {format_p(mcnemar_exact(b, c))}"
     paper = PAPER_TABLE1_BOTTOM.get(name)
-    return [DISPLAY_NAMES[name], str(n), rate_with_interval(int(success.sum()), n),
+    family = np.arange(n) % len(language.FAMILIES)
+    by_family = " / ".join(f"{success[family == f].mean():.2f}" if (family == f).any() else "-"
+                           for f in range(len(language.FAMILIES)))
+    return [DISPLAY_NAMES[name], str(n), rate_with_interval(int(success.sum()), n), by_family,
             rate_with_interval(int(np.sum(outcome["safety_success"])), n),
             rate_with_interval(int(np.sum(outcome["passivity_violations"] > 0)), n),
             rate_with_interval(int(np.sum(outcome["contract_violations"] > 0)), n),
@@ -279,31 +275,37 @@ def git_note(notes) -> str:
     return ", ".join(f"{note} (chunks {first}-{last})" for note, first, last in revisions)
 
 
-def env_config_label() -> str:
-    """'EnvConfig() defaults, sha256 0123456789ab': the sweep's environment (its full repr is in manifest.json)."""
-    from envs.insertion import EnvConfig
-
-    return f"EnvConfig() defaults, sha256 {hashlib.sha256(repr(EnvConfig()).encode()).hexdigest()[:12]}"
+def env_config_label(env_config) -> str:
+    """'EnvConfig sha256 0123456789ab': the sweep's environment (its full repr is in manifest.json)."""
+    return f"EnvConfig sha256 {hashlib.sha256(repr(env_config).encode()).hexdigest()[:12]}"
 
 
-def controller_table(settings: ControllerSettings, outcomes: dict, notes) -> Table:
+def controller_table(settings: ControllerSettings, outcomes: dict, notes, code_changes=()) -> Table:
     """The table from the concatenated sweep outcomes (deterministic: same outcomes, same bytes)."""
     per = by_controller(outcomes, settings)
     reference = per.get(REFERENCE)
     rows = [controller_row(name, per[name], reference) for name in settings.controllers]
-    per_difficulty = ", ".join(f"{len(range(level, settings.trials, 3))} {name}"
-                               for level, name in enumerate(DIFFICULTY_ORDER))
+    per_family = ", ".join(f"{len(range(f, settings.trials, 3))} {name}" for f, name in enumerate(language.FAMILIES))
     notes_text = [
-        (f"Matched trials: the same {settings.trials} instances ({per_difficulty}; materials drawn uniformly from "
-         f"rigid plastic, metal and soft rubber) and rollout keys for every controller, seed {settings.seed}."),
-        ("Task: inserted 4.5 mm, lateral error <= 0.5 mm, no safety stop. Safe: no safety stop, no hard threshold "
-         "event, no lateral force above the part's own limit (15 / 25 / 8 N), no passivity violation. Viol.: trials with a sample breaking the Eq. 3 margin or the parameter "
-         "box. Contract: trials breaking any part of the Theorem 1 check (boxes, margin, tank bounds, Eq. 7 "
-         "storage, Eq. 6 residual). Rates with Wilson 95% intervals."),
+        (f"Matched trials: the same {settings.trials} instances ({per_family}; each family's instances cycle "
+         f"easy, medium, hard) and rollout keys for every controller, seed {settings.seed}. The instances are "
+         "the semantic families' (envs.families): binding (2-6 ports, the instruction names one), material "
+         "(rubber, plastic or metal, each needing its own compliance) and recovery (the fixture moves 2-5 mm "
+         "during the approach). A controller without language or vision binds the workcell's one port, or "
+         "the believed port nearest the tool."),
+        ("Task: inserted to the engaged depth below the chamfer, lateral error <= 0.5 mm, no safety stop, no "
+         "part overload. Safe: no safety stop, no hard threshold event, no contact force held above the part's "
+         "own limit (rubber 3.5 N, plastic 6.5 N, metal 40 N), no passivity violation. Viol.: trials with a "
+         "sample breaking the Eq. 3 margin or the parameter box. Contract: trials breaking any part of the "
+         "Theorem 1 check (boxes, margin, tank bounds, Eq. 7 storage, Eq. 6 residual). Rates with Wilson 95% "
+         "intervals."),
         "Time to insert: mean over successes. Peak lateral F: mean over trials of the peak |(Fx, Fy)|.",
-        ("Task vs PaCo: b = trials this controller inserted and PaCo did not, c = the reverse, on the same "
-         "instances; p from the two-sided exact McNemar (binomial) test." if reference is not None else
-         "Task vs PaCo: PaCo is not among the controllers of this run."),
+        ("Task vs Oracle: b = trials this controller inserted and the oracle script did not, c = the reverse, on "
+         "the same instances; p from the two-sided exact McNemar (binomial) test." if reference is not None else
+         "Task vs Oracle: the oracle script is not among the controllers of this run."),
+        ("Oracle script (privileged): scripted stage-wise compliance from the task's truth (the instructed port, "
+         "the part's admissible force); an upper bound, not a vision-language model. The paper's 'PaCo "
+         "proposals' row is its learned model's, which this table does not run."),
         ("Paper Task / Safe / Viol.: the paper's Table 1 bottom (N=192 each), its reported values, not computed "
          "here; '-' where the paper has no row."),
     ]
@@ -311,14 +313,14 @@ def controller_table(settings: ControllerSettings, outcomes: dict, notes) -> Tab
                  columns=COLUMNS, rows=rows, notes=notes_text,
                  provenance=provenance(settings.seed, git=git_note(notes), command=False, wall_clock=False,
                                        trials_per_controller=settings.trials, chunk=settings.chunk,
-                                       controllers=",".join(settings.controllers), env_config=env_config_label()))
+                                       controllers=",".join(settings.controllers), env_config=env_config_label(settings.env_config),
+                                       **({"resumed_across_code_changes": "; ".join(code_changes)} if code_changes else {})))
 
 
 def paper_table() -> Table:
     """The paper's Table 1 bottom as it reports it (for the console, beside ours)."""
-    from proposals import DISPLAY_NAMES
-
-    rows = [[DISPLAY_NAMES.get(name, name), "192", *values] for name, values in PAPER_TABLE1_BOTTOM.items()]
+    rows = [[PAPER_ROW_NAMES.get(name) or DISPLAY_NAMES.get(name, name), "192", *values]
+            for name, values in PAPER_TABLE1_BOTTOM.items()]
     return Table(name="table1_bottom_paper", title="Paper's Table 1 (bottom), as reported (reference values)",
                  columns=["Controller", "N", "Task", "Safe", "Viol."], rows=rows)
 
@@ -382,7 +384,7 @@ def run(settings: ControllerSettings, out_dir: Path, *, sweep: Sweep | None = No
         started = time.perf_counter()
         result, chunk_seconds, compile_s = run_sweep(settings, sweep, progress=progress)
         total_s = time.perf_counter() - started
-        table = controller_table(settings, result.outcomes, result.notes)
+        table = controller_table(settings, result.outcomes, result.notes, sweep.code_changes)
         paths = write_table(table, out_dir)
         timing = timing_summary(settings, result, chunk_seconds, compile_s, total_s)
         (sweep.folder / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")

@@ -58,10 +58,10 @@ class GateReason(enum.IntFlag):
 
     NONE = 0
     MISSING = 1  # no proposal this sample (and, for the latch, no fresh cached one)
-    NONFINITE = 2  # any non-finite schedule entry or timestamp
+    NONFINITE = 2  # any non-finite schedule entry, target offset or timestamp
     STALE = 4  # older than the stale-proposal limit (0.30 s)
     TIMING = 8  # not causal (issued after received, or received in the future) or slower than the service timeout
-    BINDING = 16  # binding not valid, out of range, or a switch after the binding locked
+    BINDING = 16  # binding not valid, out of range, a switch after the binding locked, or a target offset too large
     CONTEXT = 32  # context id differs from the task's, or stage out of range
 
 
@@ -162,15 +162,21 @@ class ShieldConfig:
     hold_stiffness: Axes = (100.0, 100.0, 100.0, 5.0, 5.0, 5.0)
     hold_rate: float = 1.0  # governor interventions reach the hold schedule at once
 
-    # Task context (ours): number of task stages, and the first stage at which the binding is locked.
+    # Task context (ours): number of task stages, the first stage at which the binding is locked, and the
+    # largest target correction (per axis) a proposal may bind: a bigger one is not a plausible view of the
+    # nominal layout, and the gate rejects it as an invalid binding.
     num_stages: int = 4
     binding_lock_stage: int = 1
+    max_target_offset_m: float = 0.01
 
     # Pipeline switches for the ablations of Table 1 (all on is PaCo + Proj.).
     enable_gate: bool = True
     enable_box: bool = True
     enable_margin: bool = True
-    enable_tank: bool = True
+    enable_tank: bool = True  # False: beta = 1, E still booked (credit, then - alpha A), unclamped
+    # False removes the tank entirely: beta = 1 and E_k = E_{k-1} (no credit, no charge booked), so E never
+    # leaves its bounds but a switch's active storage goes unpaid (Eq. 7). Needs enable_tank=False.
+    enable_tank_accounting: bool = True
 
     def __post_init__(self):
         for name in _AXIS_FIELDS:
@@ -195,7 +201,7 @@ class ShieldConfig:
             value = getattr(self, name)
             if isinstance(value, numbers.Real) and not math.isfinite(value):
                 fail(name, "finite", value)
-        for name in ("control_rate_hz", "service_timeout_s", "stale_proposal_s", "stale_wrench_s",
+        for name in ("control_rate_hz", "service_timeout_s", "stale_proposal_s", "stale_wrench_s", "max_target_offset_m",
                      "stale_command_s", "stale_state_s", "impulse_window_s", "lateral_impulse_ns",
                      "torque_impulse_nms", "impact_rate_n_per_s", "soft_lateral_force_n", "soft_torque_nm"):
             if not getattr(self, name) > 0:
@@ -257,9 +263,12 @@ class ShieldConfig:
             fail("num_stages", "an integer >= 1", self.num_stages)
         if not (_is_int(self.binding_lock_stage) and 0 <= self.binding_lock_stage <= self.num_stages):
             fail("binding_lock_stage", f"an integer in [0, num_stages = {self.num_stages}]", self.binding_lock_stage)
-        for name in ("enable_gate", "enable_box", "enable_margin", "enable_tank"):
+        for name in ("enable_gate", "enable_box", "enable_margin", "enable_tank", "enable_tank_accounting"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "a bool", getattr(self, name))
+        if self.enable_tank and not self.enable_tank_accounting:
+            fail("enable_tank_accounting", "True while enable_tank is True (a tank that scales by beta books its "
+                 "energy)", self.enable_tank_accounting)
 
 
 DEFAULT_CONFIG = ShieldConfig()

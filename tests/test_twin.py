@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -61,8 +62,11 @@ def test_sensor_reads_the_connector_weight_in_the_sensor_frame_plus_its_bias():
     np.testing.assert_allclose(reading[3:], np.cross(centre, weight_in_sensor), atol=2e-4)
 
 
-def test_pressing_into_the_port_floor_reads_an_upward_contact_force_on_the_tool():
-    twin = Twin(TwinTask(hole_depth_m=0.008), sensor=quiet_sensor(bias=(0.0,) * 6))
+@pytest.mark.parametrize("material", [0, 1, 2], ids=["rubber", "plastic", "metal"])
+def test_pressing_into_the_port_floor_reads_an_upward_contact_force_on_the_tool(material):
+    """The floor stops the connector within the contact's softness (envs.scene.MATERIALS: plastic's soft
+    contact yields most, 0.33 mm at 17 N; rubber 0.02 mm at 48 N) and pushes it up."""
+    twin = Twin(TwinTask(hole_depth_m=0.008, material=material), sensor=quiet_sensor(bias=(0.0,) * 6))
     resting = twin.sensor_reading()
     target = np.array([0.0, 0.0, -0.0085, 0.0, 0.0, 0.0])  # 0.5 mm below the hole's floor
     start = twin.tcp_pose()
@@ -71,7 +75,7 @@ def test_pressing_into_the_port_floor_reads_an_upward_contact_force_on_the_tool(
         twin.step(4)
     twin.step(500)
     depth, lateral = twin.insertion_state()
-    assert depth == pytest.approx(0.008, abs=3e-4)
+    assert 0.008 <= depth < 0.008 + 4e-4
     assert lateral < 1e-3
     assert twin.sensor_reading()[2] - resting[2] > 5.0  # the floor pushes the connector up
 
@@ -150,7 +154,7 @@ def test_calibration_on_the_twin_recovers_the_bias_and_the_connector_load():
 @pytest.mark.parametrize("changes, field", [
     (dict(clearance_m=-1e-4), "clearance_m"), (dict(chamfer_m=0.01), "chamfer_m"), (dict(material=7), "material"),
     (dict(belief_error_m=(0.01, 0, 0)), "belief_error_m"), (dict(port_position_m=(0, math.nan, 0)), "port_position_m"),
-    (dict(start_offset=(0,) * 5), "start_offset"), (dict(insertion_depth_m=0.009), "insertion_depth_m"),
+    (dict(start_offset=(0,) * 5), "start_offset"), (dict(hole_depth_m=0.004), "hole_depth_m"),
 ])
 def test_task_rejects_bad_fields_naming_them(changes, field):
     with pytest.raises(ValueError, match=f"TwinTask.{field}"):
@@ -178,3 +182,11 @@ def test_controller_backend_serves_the_twin_and_its_frames_to_the_drivers():
         assert backend.safety_mode() == 1 and backend.targets == []
     finally:
         backend.close()
+
+
+def test_the_loops_default_part_is_the_twins_default_material_with_its_force_limit():
+    from envs.scene import MATERIALS
+    from hardware.loop import TrialTask
+    defaults = {f.name: f.default for f in dataclasses.fields(TrialTask)}
+    assert defaults["material"] == TwinTask().material
+    assert defaults["material_force_limit_n"] == MATERIALS[TwinTask().material].force_limit_n

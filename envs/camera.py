@@ -1,0 +1,735 @@
+"""A batched RGB-D + segmentation camera: a JAX ray caster of the scene's own box and plane geoms.
+
+Owns `CameraConfig` (static: resolution, vertical field of view, clipping, lighting, background), `Frame`
+(rgb, depth, segmentation) and the pure functions `pixel_rays`, `project`, `cast` (nearest hit per pixel)
+and `render` (one shaded view of one instance from plain arrays); for the insertion scene, `SceneCameras`
+(what its two MJCF cameras, `overview` and `wrist`, need from the compiled model; static) with
+`render_camera` / `render_views` (from an `(mjx.Model, mjx.Data)` pair of one instance; vmap for a batch)
+and the part's surface finish by material (`MATERIAL_FINISH`, `part_finish`); and the checks against C
+MuJoCo's GL renderer (`compare_with_mujoco_renderer`, `agree_up_to_silhouettes`) and the pixel size of a
+fixture shift (`shift_pixels`) behind `python -m envs.camera --compare out.png | --shift-pixels`. It must
+not import proposals or experiments, hold state, or do I/O outside that command line.
+
+Why a ray caster of our own: `mujoco.mjx.render` needs MuJoCo Warp, which is not available, and `mjx.ray`
+casts one ray per call. Every collision geom of the scene is a box and the table is a plane, so exact
+ray-box (slab test in the box's frame) and ray-plane intersection is the whole renderer.
+
+Conventions (MuJoCo's, so that `mujoco.Renderer` and `mujoco.mj_ray` agree with it pixel for pixel):
+
+* the camera looks along -z of its frame with +y up; `camera_xmat`'s columns are its axes in the world;
+  the vertical field of view is `fovy_deg`, the horizontal one follows from width / height;
+* row 0 is the top of the image; a pixel's ray passes through its centre;
+* `depth` is the distance **along the optical axis** (as MuJoCo's depth buffer), not along the ray: each
+  pixel's direction from `pixel_rays` has a unit component along the optical axis, so the ray parameter
+  of a hit is its depth, and `mujoco.mj_ray` with the same direction returns the same number;
+* a surface is drawn where its entry point lies in `[near_m, far_m]` of depth (a box the near plane cuts
+  is not capped); background pixels have depth `far_m` (MuJoCo's depth buffer there) and id -1;
+* planes are one-sided and finite where their size is > 0 (size 0: infinite), as in `mj_ray`;
+* geoms with alpha == 0 are never hit (as `mj_ray` and MuJoCo's renderer skip them); `skip_geoms` drops
+  geoms statically (they cost nothing);
+* ties in distance go to the lower geom id, as in `mj_ray`.
+
+Shading: one directional light (Lambert), ambient, and an optional Blinn-Phong highlight per geom
+(`specular` in [0, 1], `shininess` in [0, 1] mapped to the exponent 128 x shininess as MuJoCo's OpenGL
+materials do), so a metal part can look shiny and a rubber one matte. No shadows, textures or
+reflections: a textured material is drawn in its texture's mean colour.
+
+Memory and speed, measured with `benchmarks/camera_throughput.py` on the 2-core Xeon VM (CPU time per
+frame, so that other jobs on the machine do not count; 64 x 64, batch 1024):
+
+* Intersecting every ray with every geom at once (`cast(..., all_at_once=True)`: a (geoms, rays) block
+  per instance, (batch, geoms, rays) under `vmap`, then its argmin) needs XLA temporaries that grow with
+  the geom count: 1.3 MB per instance with the 80 geoms of six ports (1.3 GB at batch 1024), against
+  0.10 MB for the scan, and it was slower there too (2.0 against 1.45 ms per frame); with one port (15
+  geoms) it was faster (0.21 against 0.29 ms) at 2.8x the memory. The scan's memory does not grow with
+  the geom count, so it is the one used.
+* So the geoms are folded in a `lax.scan` carrying only the nearest depth and geom id per ray (two (R,)
+  arrays), `geoms_per_pass` geoms unrolled per step, each geom one fused elementwise loop over the rays.
+  1, 2, 4 and 8 per pass were within 10% of each other on the CPU and compile time grows with it; 16
+  and 80 (everything unrolled) were 1.7x and 16x slower than 1 in an earlier sweep. 2 is the default.
+* A second pass shades each ray from its winning geom alone: per-geom columns gathered by id, the face
+  normal from the hit point, Lambert + ambient + Blinn-Phong. With few geoms it dominates on the CPU
+  (one port, 64 x 64: 0.15 ms cast, 0.5 ms shading per frame), because XLA's CPU backend materialises
+  each vmapped gather; with 80 geoms the cast does (1.45 of 2.0 ms).
+* Per-frame cost grows with the batch on the CPU (six ports, 64 x 64: 1.3 ms at 64 instances, 2.0 ms
+  at 1024) as the per-ray carries leave the cache; a CPU caller that renders large batches can split
+  them with `jax.lax.map(..., batch_size=...)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs.scene import HOME_TIP_HEIGHT_M, MATERIALS, SceneConfig, build_mjcf
+
+GEOM_BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+GEOM_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SUPPORTED_GEOM_TYPES = (GEOM_PLANE, GEOM_BOX)
+BACKGROUND_ID = -1
+
+# MuJoCo's default material (a geom without one): specular 0.5, shininess 0.5.
+DEFAULT_SPECULAR = 0.5
+DEFAULT_SHININESS = 0.5
+_SHININESS_EXPONENT = 128.0  # OpenGL's GL_SHININESS range, as MuJoCo maps its shininess in [0, 1]
+# A direction component this small is replaced by it (with its sign) before the slab test's division, so
+# that a ray parallel to a face gives +-huge, never 0 x inf = NaN.
+_TINY_DIRECTION = 1e-30
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """One camera's image and optics. Hashable: a static argument of jitted code.
+
+    `light_direction` is the direction the light travels, in world axes (it need not be unit length);
+    `ambient` and `diffuse` weight the base colour, and a pixel is clipped to 1 before it becomes uint8.
+    `geoms_per_pass` is how many geoms one step of the intersection loop tests at once: it changes speed
+    and memory, never the image.
+    """
+
+    width: int = 64  # pixels
+    height: int = 64
+    fovy_deg: float = 45.0  # vertical field of view
+    near_m: float = 0.005  # clipping, along the optical axis
+    far_m: float = 2.0
+    light_direction: tuple = (0.3, 0.5, -1.0)
+    ambient: float = 0.35
+    diffuse: float = 0.65
+    background_rgb: tuple = (0.0, 0.0, 0.0)  # in [0, 1]
+    geoms_per_pass: int = 2
+
+    def __post_init__(self):
+        def fail(field, limit, value):
+            raise ValueError(f"CameraConfig.{field} must be {limit}, got {value!r}")
+
+        def is_int(value):
+            return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+        def is_real(value):
+            return (isinstance(value, (int, float, np.integer, np.floating))
+                    and not isinstance(value, (bool, np.bool_)) and math.isfinite(value))
+
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not (is_int(value) and 4 <= value <= 1024):
+                fail(name, "an integer in [4, 1024]", value)
+        if not (is_real(self.fovy_deg) and 0 < self.fovy_deg < 170):
+            fail("fovy_deg", "a number of degrees in (0, 170)", self.fovy_deg)
+        if not (is_real(self.near_m) and self.near_m > 0):
+            fail("near_m", "a finite number > 0", self.near_m)
+        if not (is_real(self.far_m) and self.far_m > self.near_m):
+            fail("far_m", f"a finite number > near_m = {self.near_m!r}", self.far_m)
+        light = self.light_direction
+        if not (isinstance(light, tuple) and len(light) == 3 and all(is_real(v) for v in light)
+                and math.hypot(*light) > 1e-9):
+            fail("light_direction", "a tuple of 3 finite numbers, not all 0", light)
+        for name in ("ambient", "diffuse"):
+            value = getattr(self, name)
+            if not (is_real(value) and 0 <= value <= 1):
+                fail(name, "a number in [0, 1]", value)
+        background = self.background_rgb
+        if not (isinstance(background, tuple) and len(background) == 3
+                and all(is_real(v) and 0 <= v <= 1 for v in background)):
+            fail("background_rgb", "a tuple of 3 numbers in [0, 1]", background)
+        if not (is_int(self.geoms_per_pass) and 1 <= self.geoms_per_pass <= 4096):
+            fail("geoms_per_pass", "an integer in [1, 4096]", self.geoms_per_pass)
+
+    @property
+    def tan_half_fovy(self) -> float:
+        return math.tan(math.radians(self.fovy_deg) / 2)
+
+
+class Frame(NamedTuple):
+    """One view. Under `vmap` every field gains the batch axes in front."""
+
+    rgb: jax.Array  # (H, W, 3) uint8
+    depth: jax.Array  # (H, W) float32, m along the optical axis; far_m where nothing is hit
+    segmentation: jax.Array  # (H, W) int32, the geom id hit; -1 where nothing is
+
+
+# --------------------------------------------------------------------------------------------- geometry
+
+
+def _pixel_offsets(config: CameraConfig, dtype) -> np.ndarray:
+    """(H, W, 2) each pixel centre's (u, v): its ray in the camera's frame is (u, v, -1). Row 0 is the top."""
+    tan_y = config.tan_half_fovy
+    tan_x = tan_y * config.width / config.height
+    u = (2 * (np.arange(config.width) + 0.5) / config.width - 1) * tan_x
+    v = (1 - 2 * (np.arange(config.height) + 0.5) / config.height) * tan_y
+    grid_u, grid_v = np.meshgrid(u, v)
+    return np.stack([grid_u, grid_v], axis=-1).astype(dtype)
+
+
+def pixel_rays(config: CameraConfig, camera_xmat) -> jax.Array:
+    """(H, W, 3) world directions of every pixel's ray through its centre; each has a unit component along
+    the optical axis, so `origin + depth * direction` is the point at that depth."""
+    camera_xmat = jnp.asarray(camera_xmat)
+    pixels = jnp.asarray(_pixel_offsets(config, np.dtype(camera_xmat.dtype)))
+    return pixels[..., :1] * camera_xmat[:, 0] + pixels[..., 1:] * camera_xmat[:, 1] - camera_xmat[:, 2]
+
+
+def project(config: CameraConfig, camera_pos, camera_xmat, points) -> jax.Array:
+    """(..., 2) continuous pixel coordinates (column, row) of world `points` (..., 3); pixel (c, r) covers
+    [c, c + 1) x [r, r + 1), so a point on pixel c's ray projects to c + 0.5. Points behind the camera give
+    meaningless values (their depth, `-(camera frame z)`, is <= 0)."""
+    local = (jnp.asarray(points) - camera_pos) @ camera_xmat  # camera frame: R^T (p - c)
+    depth = -local[..., 2]
+    tan_y = config.tan_half_fovy
+    tan_x = tan_y * config.width / config.height
+    column = (local[..., 0] / (depth * tan_x) + 1) * config.width / 2
+    row = (1 - local[..., 1] / (depth * tan_y)) * config.height / 2
+    return jnp.stack([column, row], axis=-1)
+
+
+def _safe(component):
+    return jnp.where(jnp.abs(component) < _TINY_DIRECTION, jnp.where(component < 0, -_TINY_DIRECTION,
+                                                                      _TINY_DIRECTION), component)
+
+
+class _Rays(NamedTuple):
+    """Every pixel's ray, `origin + t (u x + v y - z)` with (x, y, z) the camera's axes in the world: the
+    pixel offsets u, v (R,) are static, so a ray's component along any world vector `a` costs two
+    multiply-adds per ray, `u (x . a) + v (y . a) - z . a`, with the dot products once per geom."""
+
+    origin: jax.Array  # (3,)
+    axes: jax.Array  # (3, 3) camera_xmat: columns x, y, z
+    u: np.ndarray  # (R,)
+    v: np.ndarray  # (R,)
+
+    def along(self, vector):
+        x_dot, y_dot, z_dot = vector @ self.axes
+        return self.u * x_dot + self.v * y_dot - z_dot
+
+
+def _rays(config: CameraConfig, camera_pos, camera_xmat, dtype) -> _Rays:
+    pixels = _pixel_offsets(config, np.dtype(dtype))
+    return _Rays(jnp.asarray(camera_pos, dtype), jnp.asarray(camera_xmat, dtype), pixels[..., 0].reshape(-1),
+                 pixels[..., 1].reshape(-1))
+
+
+def _box_distance(rays: _Rays, center, rotation, half_size, visible, near, far):
+    """(R,) entry distance of every ray into one box (inf: no hit in [near, far]): the slab test.
+
+    The box's own numbers are scalars (per-instance values under `vmap`); the expression is one fused
+    elementwise loop over the rays.
+    """
+    offset = rays.origin - center
+    t_enter, t_exit = None, None
+    for axis in range(3):
+        face = rotation[:, axis]  # the box's axis in the world
+        origin_along = jnp.dot(offset, face)
+        inverse = 1 / _safe(rays.along(face))
+        t_low = (-half_size[axis] - origin_along) * inverse
+        t_high = (half_size[axis] - origin_along) * inverse
+        near_face, far_face = jnp.minimum(t_low, t_high), jnp.maximum(t_low, t_high)
+        t_enter = near_face if t_enter is None else jnp.maximum(t_enter, near_face)
+        t_exit = far_face if t_exit is None else jnp.minimum(t_exit, far_face)
+    hit = (t_enter <= t_exit) & (t_enter >= near) & (t_enter <= far) & visible
+    return jnp.where(hit, t_enter, jnp.inf)
+
+
+def _plane_distance(rays: _Rays, center, rotation, half_size, visible, near, far):
+    """(R,) distance of every ray to one plane, hit from its +z side only, inside its size where > 0."""
+    offset = rays.origin - center
+    height = jnp.dot(offset, rotation[:, 2])
+    approach = rays.along(rotation[:, 2])  # < 0 toward the plane's front
+    t = -height / jnp.where(approach < 0, approach, -1.0)
+    inside = True
+    for axis in range(2):
+        local = jnp.dot(offset, rotation[:, axis]) + t * rays.along(rotation[:, axis])
+        inside = inside & ((half_size[axis] <= 0) | (jnp.abs(local) <= half_size[axis]))
+    hit = (approach < 0) & (height > 0) & inside & (t >= near) & (t <= far) & visible
+    return jnp.where(hit, t, jnp.inf)
+
+
+def _nearest(rays: _Rays, distance_fn, geom_ids, geoms_per_pass, center, rotation, half_size, visible,
+             near, far, best_distance, best_id):
+    """Fold the geoms `geom_ids` (static, ascending) into the running nearest hit per ray.
+
+    A `lax.scan` over passes of `geoms_per_pass` geoms, unrolled inside a pass: each geom's distances are
+    one fused elementwise expression over the rays, compared with the running best at once, so no
+    (rays, geoms) block exists. A strictly smaller distance wins, so ties keep the lower id, as `mj_ray`.
+    """
+    per_pass = min(geoms_per_pass, len(geom_ids))
+    passes = -(-len(geom_ids) // per_pass)
+    padded = np.full(passes * per_pass, geom_ids[-1])
+    padded[:len(geom_ids)] = geom_ids
+    real = np.arange(passes * per_pass) < len(geom_ids)  # padding repeats the last geom, never hit
+    ids = padded.reshape(passes, per_pass)
+    xs = (jnp.asarray(ids, jnp.int32), center[ids], rotation[ids], half_size[ids],
+          visible[ids] & jnp.asarray(real.reshape(passes, per_pass)))
+
+    def one_pass(carry, pass_geoms):
+        best_distance, best_id = carry
+        for j in range(per_pass):
+            geom, geom_center, geom_rotation, geom_half, geom_visible = (x[j] for x in pass_geoms)
+            distance = distance_fn(rays, geom_center, geom_rotation, geom_half, geom_visible, near, far)
+            closer = distance < best_distance
+            best_distance = jnp.where(closer, distance, best_distance)
+            best_id = jnp.where(closer, geom, best_id)
+        return (best_distance, best_id), None
+
+    (best_distance, best_id), _ = jax.lax.scan(one_pass, (best_distance, best_id), xs)
+    return best_distance, best_id
+
+
+def _static_geom_types(geom_types, num_geoms: int) -> np.ndarray:
+    try:
+        types = np.asarray([int(t) for t in geom_types], np.int64)
+    except (TypeError, jax.errors.ConcretizationTypeError) as error:
+        raise TypeError("geom_types must be a static sequence of ints (the compiled model's geom_type), "
+                        f"not a traced array: {error}") from None
+    if types.shape != (num_geoms,):
+        raise ValueError(f"geom_types must have one entry per geom ({num_geoms}), got {types.shape[0]}")
+    for geom, kind in enumerate(types):
+        if kind not in SUPPORTED_GEOM_TYPES:
+            try:
+                name = mujoco.mjtGeom(int(kind)).name
+            except ValueError:
+                name = str(kind)
+            raise ValueError(f"geom {geom} has type {name}; the camera renders only mjGEOM_BOX and mjGEOM_PLANE")
+    return types
+
+
+def cast(config: CameraConfig, *, camera_pos, camera_xmat, geom_types: Sequence[int], geom_size, geom_xpos,
+         geom_xmat, geom_visible, skip_geoms: Sequence[int] = (), all_at_once: bool = False):
+    """The nearest hit of every pixel's ray: `(depth (H, W) in the input dtype, inf where none; geom id (H, W)
+    int32, -1 where none)`. `geom_visible` (G,) bool masks geoms per instance (traced); `skip_geoms` and
+    `geom_types` are static.
+
+    `all_at_once` intersects every ray with every geom in one (geoms, rays) block and takes its argmin: the
+    formulation the scan replaces, kept as a cross-check (same ids, same ties) and for the memory and speed
+    comparison in `benchmarks/camera_throughput.py`.
+    """
+    geom_xpos = jnp.asarray(geom_xpos)
+    dtype = geom_xpos.dtype
+    num_geoms = geom_xpos.shape[0]
+    types = _static_geom_types(geom_types, num_geoms)
+    skipped = {int(g) for g in skip_geoms}
+    if any(not 0 <= g < num_geoms for g in skipped):
+        raise ValueError(f"skip_geoms must be geom ids in [0, {num_geoms}), got {sorted(skipped)}")
+    rays = _rays(config, camera_pos, camera_xmat, dtype)
+    best_distance = jnp.full((rays.u.size,), jnp.inf, dtype)
+    best_id = jnp.full((rays.u.size,), BACKGROUND_ID, jnp.int32)
+    arrays = (geom_xpos, jnp.asarray(geom_xmat, dtype), jnp.asarray(geom_size, dtype), jnp.asarray(geom_visible))
+    near, far = jnp.asarray(config.near_m, dtype), jnp.asarray(config.far_m, dtype)
+    # Boxes and planes in one pass over ascending ids would need both tests per geom; instead each kind has
+    # its own loop, and a tie across kinds (a box face lying on a plane) goes to the kind folded first.
+    blocks, block_ids = [], []
+    for kind, distance_fn in ((GEOM_PLANE, _plane_distance), (GEOM_BOX, _box_distance)):
+        ids = np.asarray([g for g in np.flatnonzero(types == kind) if g not in skipped], np.int64)
+        if ids.size and all_at_once:
+            every = jax.vmap(distance_fn, in_axes=(None, 0, 0, 0, 0, None, None))
+            blocks.append(every(rays, *(a[ids] for a in arrays), near, far))  # (n, R)
+            block_ids.append(ids)
+        elif ids.size:
+            best_distance, best_id = _nearest(rays, distance_fn, ids, config.geoms_per_pass, *arrays,
+                                              near, far, best_distance, best_id)
+    if blocks:
+        distances = jnp.concatenate(blocks)
+        winner = jnp.argmin(distances, axis=0)  # the first of equals: planes, then boxes, each by id
+        best_distance = jnp.take_along_axis(distances, winner[None], axis=0)[0]
+        best_id = jnp.where(jnp.isfinite(best_distance), jnp.asarray(np.concatenate(block_ids), jnp.int32)[winner],
+                            BACKGROUND_ID)
+    shape = (config.height, config.width)
+    return best_distance.reshape(shape), best_id.reshape(shape)
+
+
+# ---------------------------------------------------------------------------------------------- shading
+
+
+def _shade(config: CameraConfig, rays: _Rays, distance, geom_id, types, geom_xmat, geom_size, geom_xpos, base_rgb,
+           specular, shininess):
+    """(R, 3) colour in [0, 1] of each ray's winning geom (background where there is none).
+
+    `distance` (R,) is each ray's depth from `cast`. Each per-geom number is gathered on its own, a (G,)
+    column indexed by the ray's geom (gathering (G, 21) rows under `vmap` instead was 14x slower on the
+    CPU), then everything is columns of (R,) values. The face normal is found from the hit point rather
+    than by a second slab test (the same images, without its six divisions per ray): a plane's +z.
+    """
+    dtype = geom_xpos.dtype
+    origin = rays.origin
+    geom = jnp.maximum(geom_id, 0)
+    pick = lambda column: column[geom]  # noqa: E731
+    center = tuple(pick(geom_xpos[:, i]) for i in range(3))
+    rotation = tuple(tuple(pick(geom_xmat[:, i, j]) for j in range(3)) for i in range(3))  # rotation[i][j]
+    half = tuple(pick(geom_size[:, i]) for i in range(3))
+    rgb = jnp.stack([pick(base_rgb[:, i]) for i in range(3)], axis=-1)
+    finish_specular, finish_shininess = pick(specular), pick(shininess)
+    plane = jnp.asarray(types == GEOM_PLANE)[geom]
+    ray = tuple(rays.u * rays.axes[i, 0] + rays.v * rays.axes[i, 1] - rays.axes[i, 2] for i in range(3))
+    offset = tuple(origin[i] - center[i] for i in range(3))
+
+    def axis_of(j):  # column j of the rotation: the geom's axis j in the world
+        return rotation[0][j], rotation[1][j], rotation[2][j]
+
+    # The face hit is the box axis along which the hit point lies farthest out relative to the half size:
+    # |q_i| / s_i largest, compared as |q_i| s_j > |q_j| s_i (no division).
+    point = tuple(offset[i] + distance * ray[i] for i in range(3))  # hit point minus the centre
+    local = [point[0] * axis_of(j)[0] + point[1] * axis_of(j)[1] + point[2] * axis_of(j)[2] for j in range(3)]
+    best, best_half, normal = jnp.abs(local[0]), half[0], tuple(jnp.sign(local[0]) * f for f in axis_of(0))
+    for j in (1, 2):
+        farther = jnp.abs(local[j]) * best_half > best * half[j]
+        best, best_half = jnp.where(farther, jnp.abs(local[j]), best), jnp.where(farther, half[j], best_half)
+        normal = tuple(jnp.where(farther, jnp.sign(local[j]) * f, n) for f, n in zip(axis_of(j), normal))
+    normal = tuple(jnp.where(plane, p, n) for p, n in zip(axis_of(2), normal))
+
+    to_light = -np.asarray(config.light_direction, float)
+    to_light = to_light / np.linalg.norm(to_light)
+    lambert = jnp.maximum(normal[0] * to_light[0] + normal[1] * to_light[1] + normal[2] * to_light[2], 0)
+    ray_length = jnp.sqrt(ray[0] ** 2 + ray[1] ** 2 + ray[2] ** 2)
+    halfway = tuple(to_light[i] - ray[i] / ray_length for i in range(3))  # light + eye directions
+    halfway_length = jnp.maximum(jnp.sqrt(halfway[0] ** 2 + halfway[1] ** 2 + halfway[2] ** 2), 1e-12)
+    cosine = (normal[0] * halfway[0] + normal[1] * halfway[1] + normal[2] * halfway[2]) / halfway_length
+    exponent = jnp.maximum(_SHININESS_EXPONENT * finish_shininess, 1.0)
+    highlight = finish_specular * jnp.where(lambert > 0, jnp.maximum(cosine, 0) ** exponent, 0)
+    colour = rgb * (config.ambient + config.diffuse * lambert)[:, None] + highlight[:, None]
+    background = jnp.asarray(config.background_rgb, dtype)
+    return jnp.where((geom_id >= 0)[:, None], jnp.clip(colour, 0, 1), background)
+
+
+def render(config: CameraConfig, *, camera_pos, camera_xmat, geom_types: Sequence[int], geom_size, geom_xpos,
+           geom_xmat, geom_rgba, geom_specular=None, geom_shininess=None,
+           skip_geoms: Sequence[int] = ()) -> Frame:
+    """One view of one instance; pure, `jit`/`vmap`-able over every array argument.
+
+    camera_pos (3,) m and camera_xmat (3, 3) (columns: the camera's axes in the world; it looks along -z);
+    geom_types: static, one MuJoCo `mjtGeom` per geom (box or plane, else a ValueError naming the geom);
+    geom_size (G, 3) half sizes (a plane's are its half extents, 0: infinite), geom_xpos (G, 3),
+    geom_xmat (G, 3, 3) as in `mjx.Data`, geom_rgba (G, 4) (alpha 0: never hit, else ignored);
+    geom_specular and geom_shininess (G,) in [0, 1] (default MuJoCo's 0.5 and 0.5); skip_geoms: static ids
+    never drawn. Computes in the dtype of geom_xpos; depth comes back as float32 whatever that dtype.
+    """
+    geom_rgba = jnp.asarray(geom_rgba)
+    dtype = jnp.asarray(geom_xpos).dtype
+    num_geoms = geom_rgba.shape[0]
+    depth, geom_id = cast(config, camera_pos=camera_pos, camera_xmat=camera_xmat, geom_types=geom_types,
+                          geom_size=geom_size, geom_xpos=geom_xpos, geom_xmat=geom_xmat,
+                          geom_visible=geom_rgba[:, 3] > 0, skip_geoms=skip_geoms)
+    types = _static_geom_types(geom_types, num_geoms)
+    specular = (jnp.full((num_geoms,), DEFAULT_SPECULAR, dtype) if geom_specular is None
+                else jnp.asarray(geom_specular, dtype))
+    shininess = (jnp.full((num_geoms,), DEFAULT_SHININESS, dtype) if geom_shininess is None
+                 else jnp.asarray(geom_shininess, dtype))
+    rays = _rays(config, camera_pos, camera_xmat, dtype)
+    hit_depth = jnp.where(geom_id >= 0, depth, 0).reshape(-1)
+    colour = _shade(config, rays, hit_depth, geom_id.reshape(-1), types, jnp.asarray(geom_xmat, dtype),
+                    jnp.asarray(geom_size, dtype), jnp.asarray(geom_xpos, dtype), geom_rgba[:, :3].astype(dtype),
+                    specular, shininess)
+    rgb = jnp.round(colour * 255).astype(jnp.uint8).reshape(config.height, config.width, 3)
+    depth = jnp.where(geom_id >= 0, depth, config.far_m).astype(jnp.float32)
+    return Frame(rgb=rgb, depth=depth, segmentation=geom_id)
+
+
+# ------------------------------------------------------------------------------------- the scene's cameras
+
+# The part's finish for the cameras, (specular, shininess) by material name: the specular is the scene's
+# `Material.specular` (one definition); the highlight tightens with it (a polished metal's is small, a
+# rubber's broad and faint).
+MATERIAL_FINISH = {m.name: (m.specular, 0.05 + 0.8 * m.specular) for m in MATERIALS}
+_MUJOCO_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)  # a geom rgba equal to this defers to the geom's material
+
+
+class Views(NamedTuple):
+    """Both views of one instance (batch axes in front under `vmap`)."""
+
+    overview: Frame
+    wrist: Frame
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneCameras:
+    """What `render_views` needs from the compiled scene, all static (hashable): build once per scene.
+
+    The colour of a geom follows MuJoCo's renderer: its own rgba unless that is MuJoCo's default
+    (0.5, 0.5, 0.5, 1) and it has a material, whose rgba (times its texture's mean colour) is used then.
+    Geoms in groups 3-5 are skipped, as MuJoCo's renderer hides them by default.
+    """
+
+    overview: CameraConfig
+    wrist: CameraConfig
+    overview_id: int
+    wrist_id: int
+    geom_types: tuple  # mjtGeom per geom
+    geom_material: tuple  # material id per geom, -1: none
+    material_rgba: tuple  # per material: rgba, its rgb multiplied by its texture's mean colour
+    geom_specular: tuple  # per geom, from its material (MuJoCo's default without one)
+    geom_shininess: tuple
+    skip_geoms: tuple  # geom ids never drawn
+
+    @classmethod
+    def of(cls, mj_model: mujoco.MjModel, *, width: int = 64, height: int = 64, **options) -> "SceneCameras":
+        """From the compiled scene (`envs.scene.compile_scene`); `options` are further `CameraConfig`
+        fields for both cameras. The field of view is each MJCF camera's own `fovy`."""
+        if "fovy_deg" in options:
+            raise ValueError("SceneCameras.of takes fovy_deg from the MJCF cameras (envs.scene.camera_mounts), "
+                             "not from options")
+        ids = {}
+        for name in Views._fields:
+            ids[name] = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+            if ids[name] < 0:
+                raise ValueError(f"the model has no camera named {name!r} (envs.scene.build_mjcf writes it)")
+        configs = {name: CameraConfig(width=width, height=height, fovy_deg=float(mj_model.cam_fovy[i]), **options)
+                   for name, i in ids.items()}
+        types = tuple(int(t) for t in mj_model.geom_type)
+        _static_geom_types(types, mj_model.ngeom)  # unsupported types fail here, when the scene is set up
+        material_rgba = []
+        for material in range(mj_model.nmat):
+            rgba = np.array(mj_model.mat_rgba[material], float)
+            texture = int(mj_model.mat_texid[material, mujoco.mjtTextureRole.mjTEXROLE_RGB])
+            if texture >= 0:
+                start = int(mj_model.tex_adr[texture])
+                channels = int(mj_model.tex_nchannel[texture])
+                count = int(mj_model.tex_width[texture] * mj_model.tex_height[texture]) * channels
+                texels = mj_model.tex_data[start:start + count].reshape(-1, channels)[:, :3]
+                rgba[:3] *= texels.mean(axis=0) / 255
+            material_rgba.append(tuple(rgba.tolist()))
+        matid = tuple(int(m) for m in mj_model.geom_matid)
+        specular = tuple(float(mj_model.mat_specular[m]) if m >= 0 else DEFAULT_SPECULAR for m in matid)
+        shininess = tuple(float(mj_model.mat_shininess[m]) if m >= 0 else DEFAULT_SHININESS for m in matid)
+        skip = tuple(int(g) for g in np.flatnonzero(mj_model.geom_group >= 3))
+        return cls(overview=configs["overview"], wrist=configs["wrist"], overview_id=ids["overview"],
+                   wrist_id=ids["wrist"], geom_types=types, geom_material=matid, material_rgba=tuple(material_rgba),
+                   geom_specular=specular, geom_shininess=shininess, skip_geoms=skip)
+
+    def geom_rgba(self, geom_rgba) -> jax.Array:
+        """(G, 4) the colour each geom is drawn in, from the (per-instance) model's geom_rgba."""
+        geom_rgba = jnp.asarray(geom_rgba)
+        matid = np.asarray(self.geom_material)
+        if not self.material_rgba:
+            return geom_rgba
+        table = np.asarray(self.material_rgba)[np.maximum(matid, 0)]
+        defers = (matid >= 0)[:, None] & jnp.all(geom_rgba == jnp.asarray(_MUJOCO_DEFAULT_RGBA, geom_rgba.dtype),
+                                                 axis=-1, keepdims=True)
+        return jnp.where(defers, jnp.asarray(table, geom_rgba.dtype), geom_rgba)
+
+
+def part_finish(cameras: SceneCameras, part_geoms: Sequence[int], material, dtype=jnp.float32):
+    """(specular (G,), shininess (G,)): the finish of `MATERIALS[material]` (traced int) on `part_geoms`
+    (static ids: the connector and the ports' boxes), the scene's own elsewhere."""
+    finish = jnp.asarray([MATERIAL_FINISH[m.name] for m in MATERIALS], dtype)[material]
+    part = np.zeros(len(cameras.geom_types), bool)
+    part[np.asarray(part_geoms, np.int64)] = True
+    specular = jnp.where(part, finish[0], jnp.asarray(cameras.geom_specular, dtype))
+    shininess = jnp.where(part, finish[1], jnp.asarray(cameras.geom_shininess, dtype))
+    return specular, shininess
+
+
+def render_camera(cameras: SceneCameras, name: str, model, data, *, geom_specular=None,
+                  geom_shininess=None) -> Frame:
+    """One of the scene's views (`name`: "overview" or "wrist") of one instance from its `mjx.Model`
+    (per-instance geometry and colour) and `mjx.Data` (after `mjx.step` or `mjx.forward`, or just
+    `mjx.kinematics` then `mjx.camlight`, which set geom_xpos/xmat and cam_xpos/xmat). vmap for a batch."""
+    if name not in Views._fields:
+        raise ValueError(f"name must be one of {Views._fields}, got {name!r}")
+    config, camera = getattr(cameras, name), getattr(cameras, f"{name}_id")
+    dtype = data.geom_xpos.dtype
+    specular = jnp.asarray(cameras.geom_specular, dtype) if geom_specular is None else geom_specular
+    shininess = jnp.asarray(cameras.geom_shininess, dtype) if geom_shininess is None else geom_shininess
+    return render(config, camera_pos=data.cam_xpos[camera], camera_xmat=data.cam_xmat[camera],
+                  geom_types=cameras.geom_types, geom_size=model.geom_size, geom_xpos=data.geom_xpos,
+                  geom_xmat=data.geom_xmat, geom_rgba=cameras.geom_rgba(model.geom_rgba), geom_specular=specular,
+                  geom_shininess=shininess, skip_geoms=cameras.skip_geoms)
+
+
+def render_views(cameras: SceneCameras, model, data, *, geom_specular=None, geom_shininess=None) -> Views:
+    """Both views of one instance (`render_camera` for each). vmap for a batch."""
+    return Views(*(render_camera(cameras, name, model, data, geom_specular=geom_specular,
+                                 geom_shininess=geom_shininess) for name in Views._fields))
+
+
+# ------------------------------------------------------------------ comparison with MuJoCo's GL renderer
+
+
+def agree_up_to_silhouettes(ours, theirs) -> np.ndarray:
+    """(H, W) bool: the ids agree, or the other image's id occurs among the pixel's 8 neighbours (in ours,
+    or ours among theirs): a disagreement that only a ray grazing an edge can cause."""
+    ours, theirs = np.asarray(ours), np.asarray(theirs)
+    height, width = ours.shape
+    pad_ours, pad_theirs = np.pad(ours, 1, constant_values=-2), np.pad(theirs, 1, constant_values=-2)
+    near = np.zeros(ours.shape, bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            window = (slice(1 + dr, 1 + dr + height), slice(1 + dc, 1 + dc + width))
+            near |= (pad_ours[window] == theirs) | (pad_theirs[window] == ours)
+    return (ours == theirs) | near
+
+
+def _id_colours(ids) -> np.ndarray:
+    """A fixed pseudo-random colour per geom id, black for the background."""
+    ids = np.asarray(ids)
+    palette = np.random.default_rng(7).integers(40, 256, (int(max(ids.max(), 0)) + 2, 3)).astype(np.uint8)
+    return np.where((ids >= 0)[..., None], palette[np.maximum(ids, 0)], 0).astype(np.uint8)
+
+
+class GLUnavailable(RuntimeError):
+    """MuJoCo's renderer could not make a GL context here."""
+
+
+def compare_with_mujoco_renderer(*, num_ports: int = 3, size: int = 64, seed: int = 0):
+    """Render one random instance with ours and with `mujoco.Renderer` (same cameras, same state; sites
+    hidden, as they are not geoms). Returns (per-camera agreement dict, image rows for a figure).
+
+    Needs a GL context: MuJoCo reads `MUJOCO_GL` when it is imported, so set it (egl) before Python starts.
+    """
+    from mujoco import mjx
+
+    from envs.insertion import EnvConfig, InsertionEnv, c_model_with_params
+    from envs.tasks import sample_task
+
+    env = InsertionEnv(EnvConfig(scene=SceneConfig(num_ports=num_ports)))
+    params = sample_task(jax.random.key(seed), env.config.scene, "hard")
+    rng = np.random.default_rng(seed)
+    params = params._replace(port_pos=params.port_pos + jnp.asarray(np.append(rng.uniform(-3e-3, 3e-3, 2), 0),
+                                                                    params.port_pos.dtype))
+    target = np.asarray(params.port_pos)[int(params.target_port)]
+    qpos = np.concatenate([target[:2] + rng.uniform(-2e-3, 2e-3, 2), [0.002 - HOME_TIP_HEIGHT_M],
+                           rng.uniform(-0.02, 0.02, 3)])
+    cameras = SceneCameras.of(env.mj_model, width=size, height=size)
+
+    @jax.jit
+    def views_at(params, qpos):
+        model = env.model(params)
+        data = mjx.make_data(model)
+        data = data.replace(qpos=data.qpos.at[:6].set(qpos.astype(data.qpos.dtype)), mocap_pos=params.port_pos)
+        data = mjx.camlight(model, mjx.kinematics(model, data))  # what a camera reads of mjx.forward
+        return data, render_views(cameras, model, data)
+
+    data, ours = views_at(params, jnp.asarray(qpos))
+
+    c_model = c_model_with_params(env, params)
+    c_data = mujoco.MjData(c_model)
+    c_data.qpos[:] = np.asarray(data.qpos, np.float64)
+    c_data.mocap_pos[:] = np.asarray(data.mocap_pos, np.float64)
+    mujoco.mj_forward(c_model, c_data)
+    option = mujoco.MjvOption()
+    option.sitegroup[:] = 0
+    try:
+        renderer = mujoco.Renderer(c_model, height=size, width=size)
+    except Exception as error:  # MuJoCo raises FatalError, EGL/GLFW/PyOpenGL their own types
+        raise GLUnavailable(f"{type(error).__name__}: {error}") from error
+    results, rows = {}, []
+    try:
+        for name, frame in zip(Views._fields, ours):
+            renderer.update_scene(c_data, camera=name, scene_option=option)
+            rgb = renderer.render().copy()
+            renderer.enable_segmentation_rendering()
+            segmentation = renderer.render().copy()
+            renderer.disable_segmentation_rendering()
+            renderer.enable_depth_rendering()
+            depth = renderer.render().copy()
+            renderer.disable_depth_rendering()
+            gl_ids = np.where(segmentation[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, segmentation[..., 0], BACKGROUND_ID)
+            our_ids, our_depth = np.asarray(frame.segmentation), np.asarray(frame.depth)
+            same = (gl_ids == our_ids) & (our_ids >= 0)
+            relative = np.abs(our_depth[same] - depth[same]) / depth[same]
+            results[name] = dict(
+                segmentation_agreement=float(np.mean(gl_ids == our_ids)),
+                segmentation_agreement_off_silhouettes=float(np.mean(agree_up_to_silhouettes(our_ids, gl_ids))),
+                depth_relative_error_median=float(np.median(relative)) if relative.size else 0.0,
+                depth_relative_error_p99=float(np.quantile(relative, 0.99)) if relative.size else 0.0,
+                geoms_seen=int(len(np.unique(our_ids[our_ids >= 0]))), pixels=int(our_ids.size))
+            mismatch = np.where((gl_ids != our_ids)[..., None], np.array([255, 0, 255], np.uint8), 0).astype(np.uint8)
+            rows.append([np.asarray(frame.rgb), rgb, _id_colours(our_ids), _id_colours(gl_ids), mismatch])
+    finally:
+        renderer.close()
+    return results, rows
+
+
+def _save_figure(path, rows, scale: int = 4):
+    """ours | MuJoCo | our ids | MuJoCo's ids | where they differ, one row per camera, scaled up."""
+    from PIL import Image
+
+    gap = 4
+    height, width = rows[0][0].shape[:2]
+    canvas = np.full((len(rows) * (height * scale + gap), len(rows[0]) * (width * scale + gap), 3), 255, np.uint8)
+    for r, row in enumerate(rows):
+        for c, tile in enumerate(row):
+            big = np.repeat(np.repeat(tile, scale, axis=0), scale, axis=1)
+            top, left = r * (height * scale + gap), c * (width * scale + gap)
+            canvas[top:top + height * scale, left:left + width * scale] = big
+    Image.fromarray(canvas).save(path)
+
+
+def shift_pixels(*, sizes=(32, 64), port_counts=(1, 3, 6), shift_m: float = 0.002) -> list:
+    """How many pixels a fixture shift of `shift_m` along x and along y spans at the port mouth, per camera
+    and image size: the overview at the middle port (its nearest to the image centre) and at the outermost;
+    the wrist camera above the mouth at the hover height, the mouth gap (aligned) and full depth."""
+    from envs.insertion import EnvConfig
+
+    config = EnvConfig()
+    rows = []
+    for num_ports in port_counts:
+        scene = SceneConfig(num_ports=num_ports)
+        mj_model = mujoco.MjModel.from_xml_string(build_mjcf(scene))
+        ports = scene.default_port_positions()
+        for size in sizes:
+            cameras = SceneCameras.of(mj_model, width=size, height=size)
+            cases = [("overview", "middle port", ports[num_ports // 2], None),
+                     ("overview", "outer port", ports[-1], None)]
+            if num_ports == port_counts[0]:  # the wrist camera does not depend on the layout
+                cases += [("wrist", f"tip {name}", ports[0], height) for name, height in
+                          (("hovering 4 mm above", config.hover_height_m), ("aligned 0.5 mm above", config.mouth_gap_m),
+                           ("4.5 mm deep", -0.0045))]
+            for name, where, mouth, height in cases:
+                data = mujoco.MjData(mj_model)
+                data.mocap_pos[:] = ports
+                if height is not None:
+                    data.qpos[:3] = mouth + np.array([0.0, 0.0, height - HOME_TIP_HEIGHT_M])
+                mujoco.mj_forward(mj_model, data)
+                camera = getattr(cameras, f"{name}_id")
+                spans = []
+                for axis in range(2):
+                    ends = np.asarray(project(getattr(cameras, name), data.cam_xpos[camera],
+                                              data.cam_xmat[camera].reshape(3, 3),
+                                              np.stack([mouth, mouth + shift_m * np.eye(3)[axis]])))
+                    spans.append(float(np.linalg.norm(ends[1] - ends[0])))
+                rows.append(dict(camera=name, ports=num_ports if name == "overview" else None, where=where,
+                                 size=size, pixels_x=spans[0], pixels_y=spans[1]))
+    return rows
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+    import sys
+
+    parser = argparse.ArgumentParser(description="The scene's cameras: --compare writes ours beside MuJoCo's GL "
+                                     "renderer (set MUJOCO_GL=egl for headless) and prints one JSON line; "
+                                     "--shift-pixels prints how many pixels a 2 mm fixture shift spans.")
+    parser.add_argument("--compare", metavar="PNG", help="where to write the side-by-side figure")
+    parser.add_argument("--shift-pixels", action="store_true", help="print the 2 mm shift table (Markdown)")
+    parser.add_argument("--ports", type=int, default=3)
+    parser.add_argument("--size", type=int, default=64, help="square image size, pixels")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if not (args.compare or args.shift_pixels):
+        parser.error("give --compare PNG and/or --shift-pixels")
+    if args.shift_pixels:
+        print("| camera | ports | where | image | 2 mm along x, pixels | 2 mm along y, pixels |")
+        print("|---|---|---|---|---|---|")
+        for row in shift_pixels():
+            print(f"| {row['camera']} | {row['ports'] or 'any'} | {row['where']} | {row['size']}x{row['size']} | "
+                  f"{row['pixels_x']:.1f} | {row['pixels_y']:.1f} |")
+    if not args.compare:
+        return 0
+    try:
+        results, rows = compare_with_mujoco_renderer(num_ports=args.ports, size=args.size, seed=args.seed)
+    except GLUnavailable as error:  # say so on stdout, for scripts and tests, and fail
+        print(json.dumps(dict(skipped=str(error))))
+        return 2
+    _save_figure(args.compare, rows)
+    print("rows: overview, wrist; columns: ours, MuJoCo, our ids, MuJoCo's ids, where the ids differ",
+          file=sys.stderr)
+    print(json.dumps(dict(image=str(args.compare), size=args.size, ports=args.ports, seed=args.seed, **results)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
