@@ -11,7 +11,9 @@ One 250 Hz control sample (`InsertionEnv.step`):
    run at the physics rate) is tared, turned into the contact wrench on the connector and moved to the
    tip (the TCP), in world-aligned axes;
 2. `paco_jax.shield_step` gates the proposal, runs the governor, recovery, projection and tank (or, for a
-   classical controller on the DIRECT route, `paco_jax.direct.direct_step`: box clip, governor as a monitor);
+   classical controller on the DIRECT route, `paco_jax.direct.direct_step`: box clip, governor as a monitor;
+   a direct task-space policy on the POSE route runs under `direct_step` too, and its `pose_delta` moves the
+   task reference in step 3 with the port held at rest: the servo tracks the policy's pose target itself);
 3. Eq. 1 is integrated with the applied schedule (`paco_jax.admittance_step`) around the task reference,
    which moves toward the committed stage's goal over the committed binding's believed port position, at
    the stage's speed times the governor's velocity scale (and backs off upward in RETREAT);
@@ -471,7 +473,8 @@ class InsertionEnv:
         inputs = self._shield_input(state.shield, command.proposal, state.wrench, state.wrench_stamp_s,
                                     state.port_position, state.port_velocity, time_s,
                                     self.context_at(params, time_s), P)
-        direct = command.route == Route.DIRECT
+        direct = command.route != Route.SHIELD  # DIRECT and POSE: the governor as a monitor
+        posed = command.route == Route.POSE  # a task-space policy moves the pose target; the port is bypassed
         shielded = shield_step(cfg.shield, state.shield, inputs)
         unshielded = direct_step(cfg.shield, state.shield, inputs, command.tank_energy)
         shield, trace = jax.tree.map(lambda d, s: jnp.where(direct, d, s), unshielded, shielded)
@@ -479,10 +482,13 @@ class InsertionEnv:
         setpoint = jnp.where(force_axes & jnp.all(jnp.isfinite(command.force_setpoint)), command.force_setpoint, 0)
         port = admittance_step(trace.theta, state.port_position, state.port_velocity, state.wrench - setpoint,
                                cfg.control_dt_s, trace.velocity_scale)
+        port = jax.tree.map(lambda p: jnp.where(posed, jnp.zeros_like(p), p), port)
         goal = self.stage_goal(params, shield.stage, shield.binding, state.reference, shield.target_offset)
         retreat_mode = (trace.governor_mode == GovernorMode.RETREAT) & ~direct
         reference = self._move_reference(state.reference, goal, shield.stage, retreat_mode, trace.velocity_scale,
                                          force_axes)
+        pose_delta = jnp.where(jnp.all(jnp.isfinite(command.pose_delta)), command.pose_delta, 0).astype(dtype)
+        reference = jnp.where(posed, state.reference + pose_delta * trace.velocity_scale, reference)
         command = reference + port.position
         command = jnp.where(jnp.all(jnp.isfinite(command)), command, state.last.command)  # never a non-finite target
 

@@ -32,6 +32,9 @@ class Route(enum.IntEnum):
 
     SHIELD = 0  # the full PaCo shield: gate, governor with recovery, projection, tank (`shield_step`)
     DIRECT = 1  # a classical controller as published: box clip, governor as a monitor (`direct_step`)
+    # A direct task-space policy (Table 3): `Command.pose_delta` moves the servo's pose target itself, no
+    # admittance port in between (the port is held at rest); the governor runs as a monitor (`direct_step`).
+    POSE = 2
 
 
 class Command(NamedTuple):
@@ -48,6 +51,7 @@ class Command(NamedTuple):
     force_setpoint: jax.Array  # (6,) N, N m
     force_axes: jax.Array  # (6,) bool
     tank_energy: jax.Array  # scalar J
+    pose_delta: jax.Array  # (6,) m, rad: Route.POSE only
 
 
 class ProposalSource(NamedTuple):
@@ -62,13 +66,14 @@ class ProposalSource(NamedTuple):
 
 
 def make_command(proposal: Proposal, route=Route.SHIELD, force_setpoint=None, force_axes=None,
-                 tank_energy=None) -> Command:
-    """A `Command` with defaults: no force control, no own tank."""
+                 tank_energy=None, pose_delta=None) -> Command:
+    """A `Command` with defaults: no force control, no own tank, no pose motion."""
     dtype = proposal.theta.mass.dtype
     return Command(proposal=proposal, route=jnp.asarray(route, jnp.int32),
                    force_setpoint=jnp.zeros(6, dtype) if force_setpoint is None else jnp.asarray(force_setpoint, dtype),
                    force_axes=jnp.zeros(6, bool) if force_axes is None else jnp.asarray(force_axes, bool),
-                   tank_energy=jnp.asarray(jnp.nan if tank_energy is None else tank_energy, dtype))
+                   tank_energy=jnp.asarray(jnp.nan if tank_energy is None else tank_energy, dtype),
+                   pose_delta=jnp.zeros(6, dtype) if pose_delta is None else jnp.asarray(pose_delta, dtype))
 
 
 def as_command(out) -> Command:

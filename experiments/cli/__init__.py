@@ -4,11 +4,14 @@
     paco run contract            Table 1 (top), the sampled runtime contract and its ablations
     paco run controllers         Table 1 (bottom), the classical controllers and PaCo on matched trials
     paco run insertion           the MJX insertion environment's nominal-source table (easy/medium/hard)
+    paco run table3              Table 3, direct learned-action policies (OpenVLA, DP, ACT, Octo) vs PaCo
     paco run all                 every table that exists
     paco view --trial oracle:17  rerun one trial of a controllers sweep, write its rerun .rrd, open it
     paco list                    the table names
     paco robot ...               the real-robot runtime and its twin (`experiments.cli.robot`)
     paco serve proposal ...      a proposal server for robot loops on other machines (`hardware.serve_cli`)
+    paco train dp|act|octo|openvla --data DEMOS --val DEMOS --out DIR   a direct learned-action policy
+    paco train demos --out DEMOS  record the direct policies' demonstrations (`proposals.direct.cli`)
 
 `--trials` depends on the table: insertion trials per difficulty (default 64); controller trials per
 controller (default 192, the paper's size, on an accelerator, 48 on a CPU so that the main command
@@ -38,11 +41,13 @@ TABLES = {
     "controllers": "Table 1 (bottom): the classical controllers and PaCo on the same connector trials",
     "insertion": "the insertion environment under the shield: nominal source on easy/medium/hard instances",
     "families": "the semantic task families: oracle vs nonsemantic per family and difficulty, the material matrix",
-    "all": "every table: table1 (both halves), insertion, families",
+    "table3": "Table 3: direct learned-action policies (OpenVLA tokens; DP, ACT, Octo +/- Proj.) vs PaCo",
+    "all": "every table: table1 (both halves), insertion, families, table3",
 }
 PARTS = {"table1": ("contract", "controllers"), "contract": ("contract",), "controllers": ("controllers",),
          "insertion": ("insertion",), "families": ("families",),
-         "all": ("contract", "controllers", "insertion", "families")}
+         "table3": ("table3",), "all": ("contract", "controllers", "insertion", "families", "table3")}
+TABLE3_TRIALS = {"cpu": (24, 24, 24), "full": (1200, 144, 48)}  # (OpenVLA group, matrix, chunk)
 FAMILY_TRIALS = {"cpu": (8, 4), "accelerator": (48, 12), "full": (48, 12)}  # (per family x difficulty, matrix)
 INSERTION_TRIALS = 64  # per difficulty
 PAPER_CONTROLLER_TRIALS = 192  # per controller, the paper's Table 1 bottom
@@ -217,6 +222,22 @@ def run_tables(parser, args) -> int:
                 trials, matrix = args.trials, max(1, args.trials // 4)
             families.run(families.FamiliesSettings(trials=trials, matrix_trials=matrix, seed=args.seed), args.out,
                          fresh=args.fresh)
+        if "table3" in parts:
+            from experiments import table3
+
+            print()
+            openvla_trials, matrix_trials, chunk = TABLE3_TRIALS["full" if args.full else "cpu"]
+            if args.trials is not None and args.table == "table3":
+                openvla_trials = matrix_trials = args.trials
+                chunk = args.chunk or args.trials
+            elif args.chunk is not None and args.table == "table3":
+                chunk = args.chunk
+            try:
+                settings3 = table3.Table3Settings(openvla_trials=openvla_trials, matrix_trials=matrix_trials,
+                                                  seed=args.seed, chunk=chunk)
+            except ValueError as error:
+                return _fail(parser, error)
+            table3.run(settings3, args.out, fresh=args.fresh)
     finally:
         if sweep is not None:
             sweep.close()
@@ -281,6 +302,10 @@ def main(argv=None) -> int:
         from experiments.cli import robot
 
         return robot.main(argv[1:])
+    if argv[:1] == ["train"] and argv[1:2] and argv[1] in ("dp", "act", "octo", "openvla", "demos"):
+        from proposals.direct import cli as direct_cli  # torch only; JAX for demos
+
+        return direct_cli.main(argv[1:] if argv[1] == "demos" else argv)
     if argv[:1] == ["serve"]:  # delegated whole, as robot: the server imports no JAX (and needs the serve extra)
         from hardware import serve_cli
 

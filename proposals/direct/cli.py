@@ -3,6 +3,11 @@
     train dp|act|octo|openvla --data SHARD... --val SHARD... --out DIR [--seed N] [--config ci|cpu|gpu]
           [--device auto|cpu|cuda[:i]] [--steps N] [--batch-size N] [--threads N] [--quiet]
     synthetic --out DIR [--train-episodes N] [--val-episodes N] [--seed N] [--image-size N] [--format npz|safetensors]
+    demos --out DIR [--train N] [--val N] [--test N] [--seed N] [--chunk N] [--quiet]
+          (successful oracle-shielded trials of the three families with the cameras on: `engine.record_demonstrations`)
+
+`paco train dp|act|octo|openvla ...` is `train ...` here and `paco train demos ...` is `demos ...`
+(`experiments.cli`); `--data`/`--val` also take a demonstrations directory, read as its train / val split.
 
 `main(argv) -> int`. Bad arguments exit with status 2 and a message naming the option and its limit
 (argparse's own format: "argument --seed: must be an integer in [0, 2^63), got -1").
@@ -44,6 +49,15 @@ def _shard(text: str) -> Path:
     return path
 
 
+def _shard_or_demos(text: str):
+    path = Path(text)
+    if path.is_dir():
+        if not (path / "manifest.json").is_file():
+            raise argparse.ArgumentTypeError(f"{text!r} is a directory without a demonstrations manifest.json")
+        return path
+    return _shard(text)
+
+
 def _device(text: str) -> str:
     if text in ("auto", "cpu") or text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit()):
         return text
@@ -56,8 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     train = commands.add_parser("train", help="train one policy on demonstration shards")
     train.add_argument("policy", choices=POLICY_NAMES)
-    train.add_argument("--data", nargs="+", required=True, type=_shard, metavar="SHARD", help="training shards")
-    train.add_argument("--val", nargs="+", required=True, type=_shard, metavar="SHARD", help="held-out shards")
+    train.add_argument("--data", nargs="+", required=True, type=_shard_or_demos, metavar="SHARD",
+                       help="training shards, or a demonstrations directory (its train split)")
+    train.add_argument("--val", nargs="+", required=True, type=_shard_or_demos, metavar="SHARD",
+                       help="held-out shards, or a demonstrations directory (its val split)")
     train.add_argument("--out", required=True, type=Path, help="output directory (checkpoint, curves, metrics)")
     train.add_argument("--seed", type=_integer(0, SEED_LIMIT, "2^63"), default=0)
     train.add_argument("--config", choices=PRESET_NAMES, default="ci",
@@ -74,7 +90,23 @@ def build_parser() -> argparse.ArgumentParser:
     synthetic.add_argument("--seed", type=_integer(0, SEED_LIMIT, "2^63"), default=0)
     synthetic.add_argument("--image-size", type=_integer(8, 257, "256]"), default=32)
     synthetic.add_argument("--format", choices=("npz", "safetensors"), default="npz")
+    demos = commands.add_parser("demos", help="record oracle demonstrations of the families (cameras on)")
+    demos.add_argument("--out", required=True, type=Path)
+    demos.add_argument("--train", type=_integer(0, 10**6 + 1, "10^6]"), default=96, help="trials (not episodes)")
+    demos.add_argument("--val", type=_integer(0, 10**6 + 1, "10^6]"), default=24)
+    demos.add_argument("--test", type=_integer(0, 10**6 + 1, "10^6]"), default=24)
+    demos.add_argument("--seed", type=_integer(0, 2**32, "2^32"), default=2027)
+    demos.add_argument("--chunk", type=_integer(1, 4097, "4096]"), default=48)
+    demos.add_argument("--quiet", action="store_true")
     return parser
+
+
+def _expand(paths, split: str) -> list:
+    from proposals.direct.engine import demo_shards
+    expanded = []
+    for path in paths:
+        expanded += demo_shards(path, split) if path.is_dir() else [path]
+    return expanded
 
 
 def main(argv=None) -> int:
@@ -89,6 +121,15 @@ def main(argv=None) -> int:
             task=SyntheticTask(image_size=args.image_size), suffix=f".{args.format}")
         print(json.dumps({"train": [str(p) for p in train_paths], "val": [str(p) for p in val_paths]}, indent=2))
         return 0
+    if args.command == "demos":
+        from proposals.direct.engine import DemoSettings, record_demonstrations
+        manifest = record_demonstrations(args.out, DemoSettings(
+            trials={"train": args.train, "val": args.val, "test": args.test}, seed=args.seed, chunk=args.chunk),
+            progress=not args.quiet)
+        print(json.dumps({split: {k: v for k, v in info.items() if k != "shards"}
+                          for split, info in manifest["splits"].items()}, indent=2))
+        return 0
+    args.data, args.val = _expand(args.data, "train"), _expand(args.val, "val")
     import torch
     from proposals.direct.training import train
     if args.device.startswith("cuda") and not torch.cuda.is_available():
