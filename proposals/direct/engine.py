@@ -320,8 +320,8 @@ class ClosedLoop:
         self.period = env.camera_period_samples
         self.periods = int(math.ceil(env.config.max_steps / self.period))
         self._start = jax.jit(jax.vmap(self._start_one))
-        self._advance = {flag: jax.jit(jax.vmap(lambda s, a, flag=flag: self._advance_one(s, a, flag)))
-                         for flag in (False, True)}
+        # `project` is traced (one compile serves both): the projection is computed either way and selected.
+        self._advance = jax.jit(jax.vmap(self._advance_one, in_axes=(0, 0, None)))
         self._outcome = jax.jit(jax.vmap(env.outcome))
 
     def _observe(self, state, frames):
@@ -339,13 +339,13 @@ class ClosedLoop:
         state = self.env.reset(params, reset_key)
         return state, self._sensed(state)[1]
 
-    def _advance_one(self, state, action, project: bool):
+    def _advance_one(self, state, action, project):
         increment = action.astype(self.env.dtype) / self.period
         cfg = self.env.config
 
         def sample(state, _):
             obs = self._observe(state, None)  # the projection reads the wrench and the governor, not frames
-            delta = project_pose_delta(increment, obs, cfg.shield, cfg.reference) if project else increment
+            delta = jnp.where(project, project_pose_delta(increment, obs, cfg.shield, cfg.reference), increment)
             return self.env.step(state, pose_command(obs, delta)), None
 
         state, _ = jax.lax.scan(sample, state, None, length=self.period)
@@ -355,7 +355,7 @@ class ClosedLoop:
         return self._start(params, keys)
 
     def advance(self, state, actions, project: bool = False):
-        return self._advance[bool(project)](state, actions)
+        return self._advance(state, actions, jnp.asarray(bool(project)))
 
     def outcome(self, state):
         return self._outcome(state)
