@@ -68,6 +68,21 @@ def test_action_tokens_round_trip_within_half_a_bin_and_cover_all_256_bins():
     assert torch.equal(tokenizer.encode(tokenizer.decode(all_bins)), all_bins)
 
 
+def test_openvla_targets_are_one_hot_by_default_and_an_ordinal_gaussian_with_label_smoothing():
+    from proposals.direct.openvla_tokens import OpenVLAConfig, OpenVLATokens
+    targets = torch.tensor([[0, 100, 255]])
+    plain = OpenVLATokens(OpenVLAConfig(layers=1), SHAPE).target_distribution(targets)
+    assert torch.equal(plain, torch.nn.functional.one_hot(targets, 256).float())
+    smooth = OpenVLATokens(OpenVLAConfig(layers=1, label_smoothing_bins=4.0), SHAPE).target_distribution(targets)
+    assert smooth.shape == (1, 3, 256) and torch.allclose(smooth.sum(-1), torch.ones(1, 3))
+    assert smooth.argmax(-1).tolist() == [[0, 100, 255]]
+    middle = smooth[0, 1]
+    assert torch.allclose(middle[96], middle[104]) and middle[104] / middle[100] == pytest.approx(math.exp(-0.5), rel=1e-5)
+    assert middle[:80].sum() < 1e-4  # five standard deviations away: nothing
+    with pytest.raises(ValueError, match="label_smoothing_bins"):
+        OpenVLAConfig(label_smoothing_bins=-1.0)
+
+
 def test_percentile_normalisation_maps_1st_and_99th_percentiles_to_minus_one_and_one_and_clips_outliers():
     g = torch.Generator().manual_seed(0)
     values = torch.randn(20_000, 3, generator=g) * torch.tensor([0.01, 2.0, 0.5]) + torch.tensor([0.0, 1.0, -3.0])

@@ -27,6 +27,11 @@ Deviations, and why:
 * prompt: instead of "In: What action should the robot take to {instruction}?\\nOut:" the instruction's own
   word ids followed by one learned begin-of-action token; padding ids are hidden from attention;
 * learned absolute positions instead of rotary embeddings; no KV cache (6 full passes per query);
+* targets: the `cpu` preset trains on ordinal label smoothing (`label_smoothing_bins` = 4: a discretised
+  Gaussian of 4 bins' standard deviation around the target bin instead of the one-hot; published: one-hot).
+  From scratch the 256-way head otherwise learns the bins' order from single hits only: on the synthetic
+  task (ci preset, 600 steps) the held-out MSE went from 2.07x the mean predictor's (one-hot) to 1.86x
+  (2 bins) and 1.66x (8 bins). Decoding is unchanged: greedy, one bin per dimension;
 * training: AdamW with warm-up and cosine decay at 1e-3 (CI/CPU) or 3e-4 (GPU), not 2e-5 constant at
   batch 2048 on 64 A100s.
 
@@ -58,6 +63,9 @@ class OpenVLAConfig:
     stem_widths: tuple = (16, 32, 64)
     coordinate_channels: bool = True  # CoordConv channels into the patch stem (see the deviations)
     use_film: bool = True  # FiLM the patch features by the instruction's mean word embedding (OpenVLA-OFT+)
+    # Training targets: 0 = one-hot cross-entropy (published); s > 0 = a discretised Gaussian of standard
+    # deviation s bins around the target bin (ordinal label smoothing, see the deviations).
+    label_smoothing_bins: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "stem_widths", tuple(self.stem_widths))
@@ -72,6 +80,8 @@ class OpenVLAConfig:
                 fail(field, "an integer >= 1", getattr(self, field))
         if self.token_dim % self.heads:
             fail("token_dim", f"a multiple of heads = {self.heads}", self.token_dim)
+        if not (0.0 <= self.label_smoothing_bins <= self.bins):
+            fail("label_smoothing_bins", f"in [0, bins = {self.bins}]", self.label_smoothing_bins)
 
 
 class ActionTokenizer:
@@ -158,9 +168,20 @@ class OpenVLATokens(DirectPolicy):
         targets = self.tokenizer.encode(self.action_normaliser.normalise(batch.actions[:, 0]))  # (B, 6)
         prefix, visible = self.prefix(batch.observation)
         logits = self.action_logits(prefix, visible, targets[:, :-1])  # teacher forcing
-        loss = F.cross_entropy(logits.flatten(0, 1), targets.flatten())
+        loss = F.cross_entropy(logits.flatten(0, 1), self.target_distribution(targets).flatten(0, 1))
         accuracy = (logits.argmax(-1) == targets).float().mean()
         return loss, {"cross_entropy": float(loss.detach()), "token_accuracy": float(accuracy)}
+
+    def target_distribution(self, targets: torch.Tensor) -> torch.Tensor:
+        """(..., bins) training targets of bin indices `targets`: one-hot, or with `label_smoothing_bins` = s
+        > 0 the discretised Gaussian exp(-(k - target)^2 / (2 s^2)) over the bins k, normalised."""
+        bins = self.config.bins
+        if self.config.label_smoothing_bins == 0.0:
+            return F.one_hot(targets, bins).to(torch.float32)
+        k = torch.arange(bins, device=targets.device, dtype=torch.float32)
+        distance = k - targets.unsqueeze(-1).to(torch.float32)
+        weights = torch.exp(-0.5 * (distance / self.config.label_smoothing_bins) ** 2)
+        return weights / weights.sum(-1, keepdim=True)
 
     @torch.no_grad()
     def predict_tokens(self, observation: ObservationWindow) -> torch.Tensor:
@@ -183,7 +204,7 @@ PRESETS = {
            TrainSettings(steps=600, batch_size=64, learning_rate=1e-3, weight_decay=0.0, schedule="cosine",
                          warmup_steps=50, grad_clip_norm=1.0, validate_every=100, validation_windows=128,
                          final_validation_windows=512)),
-    "cpu": (OpenVLAConfig(token_dim=96, layers=4, heads=4, stem_widths=(16, 32, 64)),
+    "cpu": (OpenVLAConfig(token_dim=96, layers=4, heads=4, stem_widths=(16, 32, 64), label_smoothing_bins=4.0),
             TrainSettings(steps=8000, batch_size=64, learning_rate=1e-3, weight_decay=0.0, schedule="cosine",
                           warmup_steps=300, grad_clip_norm=1.0, validate_every=500)),
     "gpu": (OpenVLAConfig(token_dim=256, layers=6, heads=8, stem_widths=(32, 64, 128, 256)),
