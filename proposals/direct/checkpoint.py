@@ -14,8 +14,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import torch
-
 from proposals.direct.base import DirectPolicy, policy_class
 from proposals.direct.data import DataShape
 

@@ -1,7 +1,8 @@
 """Command line of the direct learned-action policies (to be hooked under `paco train`).
 
     train dp|act|octo|openvla --data SHARD... --val SHARD... --out DIR [--seed N] [--config ci|cpu|gpu]
-          [--device auto|cpu|cuda[:i]] [--steps N] [--batch-size N] [--threads N] [--quiet]
+          [--device auto|cpu|cuda[:i]] [--steps N] [--batch-size N] [--warmup-steps N] [--validate-every N]
+          [--threads N] [--quiet]
     synthetic --out DIR [--train-episodes N] [--val-episodes N] [--seed N] [--image-size N] [--format npz|safetensors]
     demos --out DIR [--train N] [--val N] [--test N] [--seed N] [--chunk N] [--quiet]
           (successful oracle-shielded trials of the three families with the cameras on: `engine.record_demonstrations`)
@@ -81,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--device", type=_device, default="auto")
     train.add_argument("--steps", type=_integer(1), help="override the preset's optimiser steps")
     train.add_argument("--batch-size", type=_integer(1), help="override the preset's batch size")
+    train.add_argument("--warmup-steps", type=_integer(0), help="override the preset's learning-rate warm-up steps")
+    train.add_argument("--validate-every", type=_integer(1), help="override the preset's validation interval")
     train.add_argument("--threads", type=_integer(1, 1025, "1024]"), help="torch CPU threads (default: torch's)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     synthetic = commands.add_parser("synthetic", help="write synthetic demonstration shards (tests, smoke runs)")
@@ -136,7 +139,9 @@ def main(argv=None) -> int:
         parser.error(f"argument --device: {args.device} was asked for but torch sees no CUDA device")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size)) if v is not None}
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size),
+                                   ("warmup_steps", args.warmup_steps), ("validate_every", args.validate_every))
+                 if v is not None}
     metrics = train(args.policy, args.data, args.val, args.config, args.out, seed=args.seed, device=args.device,
                     overrides=overrides, progress=not args.quiet)
     held_out = metrics["held_out"]

@@ -19,7 +19,10 @@ clipping and EMA; tqdm progress bar.
 Held-out action error: for every evaluated held-out step, the action the runner would execute first from
 one query (the chunk's `execution.chunk_offset` entry) against the demonstrated action, in action units
 (m, rad): MSE and L1 averaged over the 6 dimensions; the same for a predictor that always outputs the mean
-training action; and the error over the executed part of the chunk (ensemble: the whole chunk).
+training action; each dimension's MSE over the mean predictor's on that dimension, averaged over the six
+(`per_dim_mse_ratio`: the raw ratio weighs metres and radians alike, so on the engine's demonstrations it
+mostly measures the first period's rotation); and the error over the executed part of the chunk (ensemble:
+the whole chunk).
 """
 
 from __future__ import annotations
@@ -84,6 +87,7 @@ def evaluate_action_error(policy: DirectPolicy, dataset: DemonstrationSet, ancho
     sums = dict.fromkeys(("loss", "mse", "l1", "mean_mse", "mean_l1", "chunk_mse", "mean_chunk_mse",
                           "chunk_count"), 0.0)
     per_dim = torch.zeros_like(mean_action)
+    mean_per_dim = torch.zeros_like(mean_action)
     for start in range(0, anchors.numel(), batch_size):
         batch_anchors = anchors[start:start + batch_size]
         batch = dataset.window(batch_anchors, policy.window_spec)
@@ -99,6 +103,7 @@ def evaluate_action_error(policy: DirectPolicy, dataset: DemonstrationSet, ancho
         sums["mean_mse"] += float(mean_error.pow(2).mean(-1).sum())
         sums["mean_l1"] += float(mean_error.abs().mean(-1).sum())
         per_dim += error.pow(2).sum(0)
+        mean_per_dim += mean_error.pow(2).sum(0)
         valid = truth.action_valid[:, :predicted.shape[1]]
         chunk_truth = truth.actions[:, :predicted.shape[1]]
         sums["chunk_mse"] += float((predicted - chunk_truth).pow(2).mean(-1)[valid].sum())
@@ -113,6 +118,10 @@ def evaluate_action_error(policy: DirectPolicy, dataset: DemonstrationSet, ancho
         "mse_ratio": sums["mse"] / max(sums["mean_mse"], 1e-30),
         "l1_ratio": sums["l1"] / max(sums["mean_l1"], 1e-30),
         "next_action_mse_per_dim": (per_dim / count).tolist(),
+        "mean_predictor_mse_per_dim": (mean_per_dim / count).tolist(),
+        # Each dimension's MSE over the mean predictor's on that dimension, averaged over the 6: the raw
+        # ratio above weighs m and rad alike and is dominated by the largest-variance dimensions.
+        "per_dim_mse_ratio": float((per_dim / mean_per_dim.clamp(min=1e-30)).mean()),
         "executed_chunk_mse": sums["chunk_mse"] / max(sums["chunk_count"], 1.0),
         "mean_predictor_chunk_mse": sums["mean_chunk_mse"] / max(sums["chunk_count"], 1.0),
         "windows": count,
