@@ -147,3 +147,48 @@ def test_table3_settings_check_sizes_and_checkpoints_and_lay_items_out_condition
     (tmp_path / "octo.safetensors").unlink()
     with pytest.raises(ValueError, match="octo.safetensors"):
         Table3Settings(openvla_trials=4, matrix_trials=2, chunk=2, checkpoints=str(tmp_path))
+
+
+@pytest.mark.slow
+def test_closed_loop_senses_what_the_demonstration_recorded_and_replays_its_pose_targets(tmp_path):
+    """Two easy oracle demonstrations recorded, then their actions sent open loop through `ClosedLoop` on the
+    same instances and keys: the first query sees exactly the recorded frames and proprio (one feature
+    function for both); at every period boundary the servo's pose target is the recorded one (the start's
+    plus the actions so far) and the tip follows the recorded tip pose to within 1 mm while the trial runs.
+    (Whether the replay inserts is not asserted: within a period the replay moves the target linearly with
+    no admittance, the oracle does not; measured 2026-12-15: one of the two overloaded its part.)"""
+    from envs.insertion import InsertionEnv
+    from proposals.direct.data import load_episodes
+    from proposals.sentence_embeddings import SentenceEmbeddings
+    settings = engine.DemoSettings(trials={"train": 2}, chunk=2, difficulties=("easy",))
+    manifest = engine.record_demonstrations(tmp_path, settings, progress=False)
+    assert manifest["splits"]["train"]["episodes"] == 2, manifest
+    episodes, _ = load_episodes(engine.demo_shards(tmp_path, "train")[0])
+    _, purpose = engine.DEMO_SPLITS["train"]
+    instances = [engine.draw_instance(settings.seed, i, "train", purpose, settings.difficulties) for i in range(2)]
+    params = engine.instance_batch(instances, SentenceEmbeddings().embed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(settings.seed), i))(
+        jnp.asarray([purpose * 10**7 + i for i in range(2)]))
+    env = InsertionEnv(engine.direct_env_config())
+    loop = engine.ClosedLoop(env)
+    target_of = jax.jit(jax.vmap(lambda state: engine.servo_target(env.observe(state))))
+    state, sensed = loop.start(params, keys)
+    for b, episode in enumerate(episodes):
+        assert np.array_equal(np.asarray(sensed.images[b]), episode.images[0])
+        assert np.allclose(np.asarray(sensed.proprio[b]), episode.proprio[0], atol=1e-6)
+    start_target = np.asarray(target_of(state), np.float64)
+    length = max(e.num_steps for e in episodes)
+    checked = 0
+    for k in range(length):
+        actions = np.stack([e.action[k] if k < e.num_steps else np.zeros(6, np.float32) for e in episodes])
+        state, sensed = loop.advance(state, jnp.asarray(actions))
+        done, target = np.asarray(sensed.done), np.asarray(target_of(state), np.float64)
+        for b, episode in enumerate(episodes):
+            if done[b] or k + 1 >= episode.num_steps:
+                continue
+            expected = start_target[b] + episode.action[:k + 1].astype(np.float64).sum(0)
+            assert np.allclose(target[b], expected, atol=2e-6), (b, k, target[b], expected)
+            assert np.abs(np.asarray(sensed.proprio[b, 6:9]) - episode.proprio[k + 1, 6:9]).max() < 1e-3, (b, k)
+            checked += 1
+    assert checked >= 10
+    print("replayed outcomes:", jax.device_get(loop.outcome(state)))

@@ -319,27 +319,30 @@ class ClosedLoop:
         self.env = env
         self.period = env.camera_period_samples
         self.periods = int(math.ceil(env.config.max_steps / self.period))
-        self._start = jax.jit(jax.vmap(self._start_one))
-        # `project` is traced (one compile serves both): the projection is computed either way and selected.
-        self._advance = jax.jit(jax.vmap(self._advance_one, in_axes=(0, 0, None)))
+        # Three compiled pieces, each traced once per batch shape: the reset, one period of control samples
+        # (`project` is traced: one compile serves both modes, the projection computed either way and
+        # selected) and the sensing (render + features), shared by `start` and `advance` so the camera is
+        # compiled once. Measured on the shared 2-core CPU (B = 2, float32): reset 65 s, period 142 s,
+        # sensing 16 s of XLA compile; nothing is re-traced per call.
+        self._reset = jax.jit(jax.vmap(self._reset_one))
+        self._period = jax.jit(jax.vmap(self._period_one, in_axes=(0, 0, None)))
+        self._sense = jax.jit(jax.vmap(self._sense_one))
         self._outcome = jax.jit(jax.vmap(env.outcome))
 
     def _observe(self, state, frames):
         obs = self.env.observe(state)._replace(frames=frames, frames_time_s=state.time_s)
         return for_source(DIRECT_SOURCE, obs)
 
-    def _sensed(self, state):
-        frames = self.env.render(state)
-        obs = self._observe(state, frames)
-        return frames, SensedBatch(sensed_images(obs), sensed_proprio(obs), obs.instruction_tokens,
-                                   obs.instruction_embedding.astype(jnp.float32), state.metrics.done)
+    def _sense_one(self, state):
+        obs = self._observe(state, self.env.render(state))
+        return SensedBatch(sensed_images(obs), sensed_proprio(obs), obs.instruction_tokens,
+                           obs.instruction_embedding.astype(jnp.float32), state.metrics.done)
 
-    def _start_one(self, params, key):
+    def _reset_one(self, params, key):
         reset_key, _ = jax.random.split(key)
-        state = self.env.reset(params, reset_key)
-        return state, self._sensed(state)[1]
+        return self.env.reset(params, reset_key)
 
-    def _advance_one(self, state, action, project):
+    def _period_one(self, state, action, project):
         increment = action.astype(self.env.dtype) / self.period
         cfg = self.env.config
 
@@ -349,13 +352,15 @@ class ClosedLoop:
             return self.env.step(state, pose_command(obs, delta)), None
 
         state, _ = jax.lax.scan(sample, state, None, length=self.period)
-        return state, self._sensed(state)[1]
+        return state
 
     def start(self, params, keys):
-        return self._start(params, keys)
+        state = self._reset(params, keys)
+        return state, self._sense(state)
 
     def advance(self, state, actions, project: bool = False):
-        return self._advance(state, actions, jnp.asarray(bool(project)))
+        state = self._period(state, actions, jnp.asarray(bool(project)))
+        return state, self._sense(state)
 
     def outcome(self, state):
         return self._outcome(state)
