@@ -33,7 +33,9 @@ Deviations, and why:
 * the CI preset predicts the clean action sequence (`prediction_type="sample"`, the released code's other
   switch) instead of the noise: with epsilon prediction a sub-minute CPU run does not get its samples precise
   enough to beat a mean-action predictor (measured on the synthetic task: held-out MSE 2x the mean
-  predictor's after 700 steps, against 0.4-0.5x with sample prediction); the cpu and gpu presets keep epsilon;
+  predictor's after 700 steps, against 0.4-0.5x with sample prediction). The cpu preset does too: trained
+  for 500 steps on 283 engine demonstrations with epsilon prediction its held-out MSE was 5.5x the mean
+  predictor's (noisy samples); the gpu preset keeps epsilon;
 * the loss covers padded actions at episode ends, as the published sampler (edge padding) does.
 
 Scale: published ~ 2.78e8 parameters: the U-Net at (512, 1024, 2048) with 2 x 137-D observation features
@@ -281,7 +283,7 @@ PRESETS = {
                          validate_every=100, validation_windows=128, final_validation_windows=512)),
     "cpu": (DiffusionPolicyConfig(trunk_widths=(24, 48), keypoints=32, image_feature_dim=48,
                                   language_feature_dim=48, down_dims=(40, 80, 160), step_embedding_dim=48,
-                                  crop_fraction=0.9),
+                                  crop_fraction=0.9, prediction_type="sample"),
             TrainSettings(steps=8000, batch_size=64, learning_rate=1e-3, weight_decay=1e-6, betas=(0.95, 0.999),
                           schedule="cosine", warmup_steps=200, grad_clip_norm=1.0, ema=True, validate_every=500)),
     "gpu": (DiffusionPolicyConfig(trunk_widths=(32, 64, 128), keypoints=32, image_feature_dim=64,

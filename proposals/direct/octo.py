@@ -43,7 +43,8 @@ Deviations, and why:
   noise that the clean estimate implies) and draws 4 diffusion times per example (Octo's
   n_diffusion_samples): with epsilon prediction a sub-minute CPU run leaves the 20-step ancestral sampler
   far from the data (held-out MSE 6x the mean-action predictor's, measured on the synthetic task). The
-  cpu and gpu presets predict the noise, as published.
+  cpu preset predicts the clean chunk too (with the noise, 1000 steps on 283 engine demonstrations gave
+  9.1x the mean predictor's held-out MSE); the gpu preset predicts the noise, as published.
 
 Scale: Octo-Base has 93M parameters (Octo paper); `scale_factor()` = ours / 9.3e7.
 """
@@ -82,7 +83,7 @@ class OctoConfig:
     readout_tokens: int = 1
     diffusion_steps: int = 20
     diffusion_samples: int = 1  # (time, noise) draws per window timestep and step (Octo's n_diffusion_samples)
-    prediction_type: str = "epsilon"  # "sample": the head predicts the clean chunk instead (CI preset only)
+    prediction_type: str = "epsilon"  # "sample": the head predicts the clean chunk instead (CI, CPU presets)
     head_hidden_dim: int = 128
     head_blocks: int = 3
     time_dim: int = 32
@@ -297,7 +298,8 @@ PRESETS = {
            TrainSettings(steps=600, batch_size=64, learning_rate=2e-3, weight_decay=0.1, schedule="rsqrt",
                          warmup_steps=100, grad_clip_norm=1.0, validate_every=100, validation_windows=128,
                          final_validation_windows=512)),
-    "cpu": (OctoConfig(token_dim=96, layers=4, heads=4, stem_widths=(16, 32, 64), head_hidden_dim=192),
+    "cpu": (OctoConfig(token_dim=96, layers=4, heads=4, stem_widths=(16, 32, 64), head_hidden_dim=192,
+                       prediction_type="sample"),
             TrainSettings(steps=8000, batch_size=64, learning_rate=1e-3, weight_decay=0.1, schedule="rsqrt",
                           warmup_steps=500, grad_clip_norm=1.0, validate_every=500)),
     "gpu": (OctoConfig(token_dim=256, layers=6, heads=8, stem_widths=(32, 64, 128, 256), head_hidden_dim=256),
