@@ -56,10 +56,15 @@ def stack(observations):
     return ObservationBatch(*(torch.cat(fields) for fields in zip(*observations)))
 
 
-# OpenVLA's ci preset does not learn the synthetic task (measured, 1 thread on the shared 2-core CPU: held-out
-# MSE 2.07x the mean predictor's after 600 steps, 1.58x at lr 3e-3, 1.45x after 1500 steps with a held-out
-# token cross-entropy above uniform: it overfits 240 episodes); it is left out here until a preset that does
-# is found, rather than held to a weaker bar.
+# OpenVLA's ci preset does not learn the synthetic task in a CI-sized run (measured, 1 thread on the shared
+# 2-core CPU, 600 steps): one-hot targets 2.07x the mean predictor's held-out MSE (1.58x at lr 3e-3, 1.45x
+# after 1500 steps; held-out token cross-entropy above uniform: it overfits); with ordinal label smoothing it
+# stops overfitting (train and held-out cross-entropy equal) but underfits: 1.86x (2 bins), 1.66x (8 bins),
+# 1.58x (8 bins, lr 3e-3), cross-entropy still 1.1 nats above the smoothed targets' entropy, the height
+# action learned (0.28x) and the lateral ones worse than the mean (2.1x, 1.7x: a confident wrong direction).
+# A 256-way head trained from scratch needs more steps than a CI run has; on the engine's demonstrations the
+# cpu preset (4 bins' smoothing, 1000 steps) reaches 0.75x (proposals/direct/checkpoints/openvla.json).
+# It is left out here rather than held to a weaker bar.
 LEARNING_POLICIES = tuple(name for name in POLICY_NAMES if name != "openvla")
 
 
