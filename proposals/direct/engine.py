@@ -322,7 +322,7 @@ class ClosedLoop:
         # Three compiled pieces, each traced once per batch shape: the reset, one period of control samples
         # (`project` is traced: one compile serves both modes, the projection computed either way and
         # selected) and the sensing (render + features), shared by `start` and `advance` so the camera is
-        # compiled once. Measured on the shared 2-core CPU (B = 2, float32): reset 65 s, period 142 s,
+        # compiled once. Measured on the shared 2-core CPU (B = 2, float32, load about 10): reset 65 s, period 142 s,
         # sensing 16 s of XLA compile; nothing is re-traced per call.
         self._reset = jax.jit(jax.vmap(self._reset_one))
         self._period = jax.jit(jax.vmap(self._period_one, in_axes=(0, 0, None)))
