@@ -9,7 +9,8 @@ Every factory takes the environment's `ShieldConfig` (its parameter box, its tan
 default configuration of its own. Every source has the signature of `envs.interface.ProposalSource` and is
 jit/vmap-able JAX. The oracle script and the nonsemantic shield send `Proposal`s through the full shield; the
 classical baselines send DIRECT `Command`s (as published, under the same thresholds as a monitor). Only the
-oracle script (and the scripted nominal source) are `privileged`: they receive the task's truth.
+oracle script (and the scripted nominal source) are `privileged`: they receive the task's truth. The learned
+proposal model ("paco-vla", `proposals.vla`) is not: it sees camera frames, the instruction and the sensed state.
 """
 
 from __future__ import annotations
@@ -42,10 +43,13 @@ SOURCES = {
     "oracle": _factory("proposals.oracle", "oracle_source", takes_config=False),
     "nominal": _factory("envs.nominal", "nominal_source", takes_config=False),
     "missing": _factory("envs.nominal", "missing_source", takes_config=False),
+    # the learned vision-language proposal model; options: checkpoint_path (default the committed
+    # proposals/vla/checkpoints/paco_vla.safetensors), camera_geometry, at_policy_rate's
+    "paco-vla": _factory("proposals.vla.source", "vla_source"),
 }
 
 TABLE1_CONTROLLERS = ("fixed-admittance", "rule-admittance", "passivity-observer", "energy-tank", "force-scheduling",
-                      "nonsemantic", "oracle")
+                      "nonsemantic", "paco-vla", "oracle")
 DISPLAY_NAMES = {
     "fixed-admittance": "Fixed adm. (Hogan 1985)",
     "rule-admittance": "Rule admittance (Hogan 1985)",
@@ -56,6 +60,7 @@ DISPLAY_NAMES = {
     "oracle": "Oracle script (privileged)",
     "nominal": "Scripted nominal",
     "missing": "No proposals",
+    "paco-vla": "PaCo-VLA (learned proposals)",
 }
 
 
@@ -97,15 +102,22 @@ class SwitchSettings(NamedTuple):
 
 def switch_source(names, config: ShieldConfig) -> ProposalSource:
     """One source over `names`: each instance is driven by `names[settings]` (an int32 per instance, or a
-    `SwitchSettings` that also gives the members' own settings).
+    `SwitchSettings` that also gives the members' own settings). A member is a registered source's name or
+    an already built `ProposalSource` (e.g. a wrapped one: Table 2's counterfactual modes).
 
     Every source proposes every sample from the same observation and key (the others' replies are dropped),
     each seeing only what it may see (`envs.interface.for_source`), so the chosen one behaves exactly as it
     does alone; the cost is small next to the physics. The switch is privileged if any member is, and strips
     the truth for the members that are not.
     """
-    names = check_names(names)
-    sources = tuple(make_source(name, config) for name in names)
+    members = tuple(names)
+    if all(isinstance(member, str) for member in members):
+        check_names(members)  # the registry's own messages (unknown, empty, repeated)
+    names = tuple(member.name if isinstance(member, ProposalSource) else member for member in members)
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"switch_source: members must be non-empty with distinct names, got {list(names)}")
+    sources = tuple(member if isinstance(member, ProposalSource) else make_source(member, config)
+                    for member in members)
 
     def init(obs, settings):
         members = (None,) * len(sources)

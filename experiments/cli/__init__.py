@@ -4,20 +4,30 @@
     paco run contract            Table 1 (top), the sampled runtime contract and its ablations
     paco run controllers         Table 1 (bottom), the classical controllers and PaCo on matched trials
     paco run insertion           the MJX insertion environment's nominal-source table (easy/medium/hard)
+    paco run families            the semantic task families: oracle vs nonsemantic, the material matrix
+    paco run table2              Table 2, the counterfactual semantic sweep (11 modes x 3 families x 3 levels)
     paco run table3              Table 3, direct learned-action policies (OpenVLA, DP, ACT, Octo) vs PaCo
+    paco run ev                  the EV charging-gun transfer task: oracle vs nonsemantic (8 per difficulty on CPU)
     paco run all                 every table that exists
     paco view --trial oracle:17  rerun one trial of a controllers sweep, write its rerun .rrd, open it
+    paco figures                 draw every figure whose stored results exist (`experiments.figures`)
     paco list                    the table names
     paco robot ...               the real-robot runtime and its twin (`experiments.cli.robot`)
     paco serve proposal ...      a proposal server for robot loops on other machines (`hardware.serve_cli`)
+    paco data proposal ...       the learned proposal model's training data from the engine (`proposals.vla.generate`)
+    paco train proposal ...      train it (`proposals.vla.train`)
+    paco eval proposal ...       evaluate it on held-out rows, or --closed-loop against the oracle (`proposals.vla.evaluate`)
     paco train dp|act|octo|openvla --data DEMOS --val DEMOS --out DIR   a direct learned-action policy
     paco train demos --out DEMOS  record the direct policies' demonstrations (`proposals.direct.cli`)
 
 `--trials` depends on the table: insertion trials per difficulty (default 64); controller trials per
 controller (default 192, the paper's size, on an accelerator, 48 on a CPU so that the main command
-finishes in minutes on two cores; `--full` asks for 192 anywhere). The controller sweep is resumable: it
-lives in `<out>/table1_bottom/`, killed and started again with the same options it computes only what is
-missing and writes the same table; with other options it refuses (use another --out, or --fresh).
+finishes in minutes on two cores; `--full` asks for 192 anywhere); Table 2 paired replicates per family and
+difficulty (default 16, the paper's 1584 trials, on an accelerator or with `--full`, 2 on a CPU); Table 3
+trials per condition (default 24 in both groups, `--full` the paper's 1200 and 144). The controller, Table 2
+and Table 3 sweeps are resumable: they live in `<out>/table1_bottom/`, `<out>/table2/` and `<out>/table3/`, killed
+and started again with the same options they compute only what is missing and write the same tables; with
+other options they refuse (use another --out, or --fresh).
 
 Options are checked before any work starts (sizes, seed, dtype, device, output folder, a stored sweep's
 settings, a trial ID against its sweep), and a bad one is reported with the option's name and its limit.
@@ -41,18 +51,29 @@ TABLES = {
     "controllers": "Table 1 (bottom): the classical controllers and PaCo on the same connector trials",
     "insertion": "the insertion environment under the shield: nominal source on easy/medium/hard instances",
     "families": "the semantic task families: oracle vs nonsemantic per family and difficulty, the material matrix",
+    "ev": "the EV charging-gun transfer task: oracle vs nonsemantic per difficulty (not in all)",
+    "table2": "Table 2: the counterfactual semantic sweep, 11 modes x 3 families x 3 difficulties, paired",
     "table3": "Table 3: direct learned-action policies (OpenVLA tokens; DP, ACT, Octo +/- Proj.) vs PaCo",
-    "all": "every table: table1 (both halves), insertion, families, table3",
+    "all": "every table: table1 (both halves), insertion, families, table2, table3",
 }
-PARTS = {"table1": ("contract", "controllers"), "contract": ("contract",), "controllers": ("controllers",),
-         "insertion": ("insertion",), "families": ("families",),
-         "table3": ("table3",), "all": ("contract", "controllers", "insertion", "families", "table3")}
+PARTS = {"ev": ("ev",), "table1": ("contract", "controllers"), "contract": ("contract",), "controllers": ("controllers",),
+         "insertion": ("insertion",), "families": ("families",), "table2": ("table2",), "table3": ("table3",),
+         "all": ("contract", "controllers", "insertion", "families", "table2", "table3")}
+TABLE2_SWEEP = "table2"  # experiments.table2.SWEEP_NAME
+PAPER_TABLE2_REPLICATES, CPU_TABLE2_REPLICATES = 16, 2  # per family x difficulty: 1584 and 198 trials
+CPU_TABLE2_CHUNK, ACCELERATOR_TABLE2_CHUNK = 99, 792
 TABLE3_TRIALS = {"cpu": (24, 24, 24), "full": (1200, 144, 48)}  # (OpenVLA group, matrix, chunk)
 FAMILY_TRIALS = {"cpu": (8, 4), "accelerator": (48, 12), "full": (48, 12)}  # (per family x difficulty, matrix)
 INSERTION_TRIALS = 64  # per difficulty
 PAPER_CONTROLLER_TRIALS = 192  # per controller, the paper's Table 1 bottom
 CPU_CONTROLLER_TRIALS = 48
 CPU_CHUNK, ACCELERATOR_CHUNK = 84, 448  # rollouts per saved chunk of the controller sweep
+
+
+# paco VERB proposal ...: the learned proposal model's commands, delegated whole to their modules
+PROPOSAL_VERBS = {"data": ("proposals.vla.generate", "the model's training data from seeded family rollouts"),
+                  "train": ("proposals.vla.train", "train the model (seeded, loss curves, safetensors)"),
+                  "eval": ("proposals.vla.evaluate", "held-out metrics, or --closed-loop task success vs the oracle")}
 
 
 class UsageError(Exception):
@@ -92,14 +113,21 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trials", type=_positive_int("--trials", 1, 10**6), default=None,
                      help=f"controllers: matched trials per controller (default {PAPER_CONTROLLER_TRIALS} on an "
                      f"accelerator, {CPU_CONTROLLER_TRIALS} on CPU); insertion: trials per difficulty (default "
-                     f"{INSERTION_TRIALS})")
+                     f"{INSERTION_TRIALS}); table2: paired replicates per family and difficulty (default "
+                     f"{PAPER_TABLE2_REPLICATES} on an accelerator, {CPU_TABLE2_REPLICATES} on CPU); table3: trials per "
+                     f"condition of both groups (default {TABLE3_TRIALS['cpu'][0]})")
     run.add_argument("--full", action="store_true",
-                     help=f"controllers at the paper's size, {PAPER_CONTROLLER_TRIALS} trials each, on any device")
+                     help=f"the paper's sizes on any device: controllers {PAPER_CONTROLLER_TRIALS} trials each, table2 "
+                     f"{PAPER_TABLE2_REPLICATES} replicates (1584 trials), table3 {TABLE3_TRIALS['full'][0]} (OpenVLA group) "
+                     f"and {TABLE3_TRIALS['full'][1]} (matrix) trials per condition")
     run.add_argument("--chunk", type=_positive_int("--chunk", 1, 10**6), default=None,
                      help=f"controllers: rollouts per compiled batch and saved chunk (default {CPU_CHUNK} on CPU, "
-                     f"{ACCELERATOR_CHUNK} on an accelerator)")
+                     f"{ACCELERATOR_CHUNK} on an accelerator); table3: per chunk, dividing both trial counts")
     run.add_argument("--fresh", action="store_true",
-                     help="delete a stored controller sweep in --out and start it over")
+                     help="delete the stored sweeps (controllers, families, table2, table3) in --out and start them over")
+    run.add_argument("--live", choices=("auto", "vla", "stand-in"), default="auto",
+                     help="table2: the live L+V source: the learned model (vla), or the privileged ideal-parse "
+                     "stand-in; auto (default): the model where it loads, else the stand-in")
     run.add_argument("--allow-code-change", action="store_true",
                      help="resume a stored sweep although the code that computed its chunks has changed (the "
                      "table's provenance then names the changed files)")
@@ -118,10 +146,24 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--no-open", action="store_true", help="write the file only; do not start a viewer")
     view.add_argument("--no-camera", action="store_true", help="do not try MuJoCo's offscreen renderer")
     _add_device(view)
+    figures = commands.add_parser("figures", help="draw every figure whose stored results exist (PNG and PDF); "
+                                  "list what was skipped and why")
+    figures.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                         help=f"the results folder `paco run` wrote (default {DEFAULT_OUT})")
+    figures.add_argument("--figures", type=Path, default=None, help="where to write them (default <out>/figures)")
+    figures.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                         help="some of: heatmap shield contact visual (default all)")
+    figures.add_argument("--camera-size", type=_positive_int("--camera-size", 8, 256), default=64,
+                         help="visual panel: camera frames are SIZE x SIZE pixels (default 64)")
+    _add_device(figures)
     commands.add_parser("list", help="list the tables")
     commands.add_parser("robot", help="real-robot runtime: paco robot calibrate|run|report (see paco robot -h)")
     commands.add_parser("serve", help="proposal server: paco serve proposal --source NAME --port N "
                         "(see paco serve -h)")
+    for verb, text in PROPOSAL_VERBS.items():
+        extra = (" | paco train dp|act|octo|openvla|demos: a direct learned-action policy or its demonstrations"
+                 if verb == "train" else "")
+        commands.add_parser(verb, help=f"paco {verb} proposal: {text[1]} (see paco {verb} proposal -h){extra}")
     return parser
 
 
@@ -186,6 +228,11 @@ def run_tables(parser, args) -> int:
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     parts = PARTS[args.table]
+    if "table3" in parts:  # checked before the first table runs, as the sweeps' settings
+        try:
+            table3_settings = table3_settings_from(args)
+        except ValueError as error:
+            return _fail(parser, error)
     sweep = None
     if "controllers" in parts:  # its settings and any stored sweep are checked before the first table runs
         from experiments import controllers
@@ -196,6 +243,19 @@ def run_tables(parser, args) -> int:
             sweep = controllers.open_controller_sweep(settings, args.out, fresh=args.fresh,
                                                       allow_code_change=args.allow_code_change)
         except (ValueError, SweepBusy) as error:
+            return _fail(parser, error)
+    table2_sweep = None
+    if "table2" in parts:
+        from experiments import table2
+        from experiments.sweep import SweepBusy
+
+        try:
+            table2_settings = table2_settings_from(args, accelerator=jax.default_backend() != "cpu")
+            table2_sweep = table2.open_table2_sweep(table2_settings, args.out, fresh=args.fresh,
+                                                    allow_code_change=args.allow_code_change)
+        except (ValueError, SweepBusy) as error:
+            if sweep is not None:
+                sweep.close()
             return _fail(parser, error)
     try:
         if "contract" in parts:
@@ -222,26 +282,60 @@ def run_tables(parser, args) -> int:
                 trials, matrix = args.trials, max(1, args.trials // 4)
             families.run(families.FamiliesSettings(trials=trials, matrix_trials=matrix, seed=args.seed), args.out,
                          fresh=args.fresh)
+        if "table2" in parts:
+            print()
+            table2.run(table2_settings, args.out, sweep=table2_sweep)
         if "table3" in parts:
             from experiments import table3
 
             print()
-            openvla_trials, matrix_trials, chunk = TABLE3_TRIALS["full" if args.full else "cpu"]
-            if args.trials is not None and args.table == "table3":
-                openvla_trials = matrix_trials = args.trials
-                chunk = args.chunk or args.trials
-            elif args.chunk is not None and args.table == "table3":
-                chunk = args.chunk
-            try:
-                settings3 = table3.Table3Settings(openvla_trials=openvla_trials, matrix_trials=matrix_trials,
-                                                  seed=args.seed, chunk=chunk)
-            except ValueError as error:
-                return _fail(parser, error)
-            table3.run(settings3, args.out, fresh=args.fresh)
+            table3.run(table3_settings, args.out, fresh=args.fresh)
+        if "ev" in parts:
+            from experiments import ev
+
+            print()
+            on_cpu = jax.default_backend() == "cpu" and not args.full
+            trials = args.trials if args.trials is not None else (ev.CPU_TRIALS if on_cpu else ev.FULL_TRIALS)
+            ev.run(ev.EvSettings(trials=trials, seed=args.seed), args.out)
     finally:
         if sweep is not None:
             sweep.close()
+        if table2_sweep is not None:
+            table2_sweep.close()
     return 0
+
+
+def table2_settings_from(args, accelerator: bool):
+    """Table 2's settings from the options: `--trials` is replicates per family and difficulty, `--chunk`
+    rollouts per saved chunk (both only where the table run is table2 itself)."""
+    from experiments.table2 import Table2Settings
+
+    own = args.table == "table2"
+    if args.full:
+        replicates = PAPER_TABLE2_REPLICATES
+    elif args.trials is not None and own:
+        replicates = args.trials
+    else:
+        replicates = PAPER_TABLE2_REPLICATES if accelerator else CPU_TABLE2_REPLICATES
+    if args.chunk is not None and own:
+        chunk = args.chunk
+    else:
+        chunk = ACCELERATOR_TABLE2_CHUNK if accelerator else CPU_TABLE2_CHUNK
+    return Table2Settings(replicates=replicates, seed=args.seed, chunk=chunk, live=args.live)
+
+
+def table3_settings_from(args):
+    """Table 3's settings from the options: `--trials` is trials per condition of both groups and `--chunk`
+    rollouts per saved chunk (both only where the table run is table3 itself); `--full` the paper's sizes."""
+    from experiments.table3 import Table3Settings
+
+    openvla_trials, matrix_trials, chunk = TABLE3_TRIALS["full" if args.full else "cpu"]
+    if args.trials is not None and args.table == "table3":
+        openvla_trials = matrix_trials = args.trials
+        chunk = args.chunk or args.trials
+    elif args.chunk is not None and args.table == "table3":
+        chunk = args.chunk
+    return Table3Settings(openvla_trials=openvla_trials, matrix_trials=matrix_trials, seed=args.seed, chunk=chunk)
 
 
 def view_trial(parser, args) -> int:
@@ -296,6 +390,32 @@ def view_trial(parser, args) -> int:
     return 0
 
 
+def draw_figures(parser, args) -> int:
+    """`paco figures`: check the options, then draw what exists and say what was skipped."""
+    names = ("heatmap", "shield", "contact", "visual")  # experiments.figures.FIGURE_NAMES (it imports matplotlib)
+    try:
+        only = tuple(args.only) if args.only else names
+        unknown = [name for name in only if name not in names]
+        if unknown:
+            raise UsageError(f"--only: unknown figures {unknown}; choose from {', '.join(names)}")
+        if not args.out.is_dir():
+            raise UsageError(f"--out {args.out} is not a folder (run `paco run all --out {args.out}` first)")
+        figures_dir = args.figures or args.out / "figures"
+        _check_writable(figures_dir, "--figures")
+        if any(name != "heatmap" for name in only):
+            _apply_device(args.device)
+    except UsageError as error:
+        return _fail(parser, error)
+    from experiments import figures
+
+    results = figures.draw_all(args.out, figures_dir, only=only, camera_size=args.camera_size)
+    drawn = [r for r in results if isinstance(r, figures.Drawn)]
+    skipped = [r for r in results if isinstance(r, figures.Skipped)]
+    print(f"{len(drawn)} figure{'s' * (len(drawn) != 1)} drawn in {figures_dir}"
+          + (f"; skipped: {', '.join(r.name for r in skipped)}" if skipped else ""))
+    return 0
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["robot"]:  # delegated whole: the robot side imports no JAX
@@ -310,14 +430,20 @@ def main(argv=None) -> int:
         from hardware import serve_cli
 
         return serve_cli.main(argv[1:])
+    if argv[:1] and argv[0] in PROPOSAL_VERBS and argv[1:2] == ["proposal"]:
+        return importlib.import_module(PROPOSAL_VERBS[argv[0]][0]).main(argv[2:])
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in PROPOSAL_VERBS:
+        parser.error(f"paco {args.command} takes one subject: proposal (paco {args.command} proposal -h)")
     if args.command == "list":
         for name, text in TABLES.items():
             print(f"{name:12s} {text}")
         return 0
     if args.command == "view":
         return view_trial(parser, args)
+    if args.command == "figures":
+        return draw_figures(parser, args)
     return run_tables(parser, args)
 
 
