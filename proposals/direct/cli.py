@@ -21,8 +21,13 @@ import json
 import sys
 from pathlib import Path
 
+import torch
+
 from proposals.direct.base import POLICY_NAMES, PRESET_NAMES
 from proposals.direct.data import SHARD_SUFFIXES
+from proposals.direct.engine import DemoSettings, demo_shards, record_demonstrations
+from proposals.direct.synthetic import SyntheticTask, write_synthetic_shards
+from proposals.direct.training import train
 
 SEED_LIMIT = 2 ** 63
 
@@ -105,7 +110,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _expand(paths, split: str) -> list:
-    from proposals.direct.engine import demo_shards
     expanded = []
     for path in paths:
         expanded += demo_shards(path, split) if path.is_dir() else [path]
@@ -118,14 +122,12 @@ def main(argv=None) -> int:
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"argument --out: {str(args.out)!r} exists and is not a directory")
     if args.command == "synthetic":
-        from proposals.direct.synthetic import SyntheticTask, write_synthetic_shards
         train_paths, val_paths = write_synthetic_shards(
             args.out, train_episodes=args.train_episodes, val_episodes=args.val_episodes, seed=args.seed,
             task=SyntheticTask(image_size=args.image_size), suffix=f".{args.format}")
         print(json.dumps({"train": [str(p) for p in train_paths], "val": [str(p) for p in val_paths]}, indent=2))
         return 0
     if args.command == "demos":
-        from proposals.direct.engine import DemoSettings, record_demonstrations
         manifest = record_demonstrations(args.out, DemoSettings(
             trials={"train": args.train, "val": args.val, "test": args.test}, seed=args.seed, chunk=args.chunk),
             progress=not args.quiet)
@@ -133,8 +135,6 @@ def main(argv=None) -> int:
                           for split, info in manifest["splits"].items()}, indent=2))
         return 0
     args.data, args.val = _expand(args.data, "train"), _expand(args.val, "val")
-    import torch
-    from proposals.direct.training import train
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error(f"argument --device: {args.device} was asked for but torch sees no CUDA device")
     if args.threads is not None:

@@ -37,17 +37,23 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from envs import language
 from envs.camera import RolloutCamera
 from envs.families import family_config, instance_rng, sample_instance, stack_instances, with_embeddings
 from envs.insertion import EnvConfig, Failure, InsertionEnv
 from envs.interface import ProposalSource, Route, for_source, make_command, proposal_from
+from envs.rollout import make_batch_rollout
 from envs.tasks import DIFFICULTY_NAMES
 from paco_jax.config import GovernorMode, ShieldConfig
 from paco_jax.constants import TaskReference
 from paco_jax.observation import Observation
 from proposals.direct.data import Episode, ShardMetadata, save_shard
+from proposals.direct.runner import ObservationBatch
+from proposals.oracle import oracle_source
+from proposals.sentence_embeddings import SentenceEmbeddings
 
 POLICY_RATE_HZ = 10.0
 CAMERA = RolloutCamera(width=32, height=32, rate_hz=POLICY_RATE_HZ)
@@ -193,8 +199,6 @@ class DemoSettings:
 
 
 def _oracle_batch(env_config: EnvConfig):
-    from envs.rollout import make_batch_rollout
-    from proposals.oracle import oracle_source
     env = InsertionEnv(env_config)
     return env, make_batch_rollout(env, oracle_source(), record_frames=True)
 
@@ -229,9 +233,7 @@ def record_demonstrations(out_dir, settings: DemoSettings = DemoSettings(), *, e
                           embed=None, progress: bool = True) -> dict:
     """Oracle-shielded trials of the families with the cameras on, the successful ones written as shards
     `<split>-NNNN.safetensors` under `out_dir`, and `manifest.json` (counts, oracle success, digests)."""
-    from tqdm import tqdm
     if embed is None:
-        from proposals.sentence_embeddings import SentenceEmbeddings
         embed = SentenceEmbeddings().embed
     env_config = direct_env_config() if env_config is None else env_config
     if env_config.camera is None:
@@ -369,8 +371,6 @@ class ClosedLoop:
 def run_policy(loop: ClosedLoop, runner, params, keys, *, project: bool = False, timing: dict | None = None):
     """Run `runner` (a `proposals.direct.runner.PolicyRunner` of the batch's size) closed loop on the batch;
     returns the outcomes. `timing`, if given, accumulates seconds spent in the policy and in the plant."""
-    import torch
-    from proposals.direct.runner import ObservationBatch
     runner.reset()
     t0 = time.perf_counter()
     state, sensed = loop.start(params, keys)

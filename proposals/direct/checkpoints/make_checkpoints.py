@@ -34,7 +34,10 @@ ROOT = HERE.parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+import torch  # noqa: E402
+
 from proposals.direct.base import POLICY_NAMES, PRESET_NAMES  # noqa: E402
+from proposals.direct.training import train  # noqa: E402
 
 WELL_BELOW = 0.5  # held-out MSE ratio under which a policy counts as learned (the CI learning tests' bar)
 
@@ -46,7 +49,6 @@ def _shards(demos: Path, split: str) -> list:
 
 def train_one(policy: str, demos: Path, out: Path, preset: str, device: str, steps: int | None,
               warmup_steps: int | None = None) -> dict:
-    from proposals.direct.training import train
     run_dir = out / "runs" / policy
     overrides = {} if steps is None else {"steps": steps, "validate_every": max(1, steps // 5)}
     if warmup_steps is not None:
@@ -101,7 +103,6 @@ def main(argv=None) -> int:
     if args.threads is not None:
         if args.threads < 1:
             parser.error(f"argument --threads: must be an integer >= 1, got {args.threads}")
-        import torch
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.parallel and len(args.policies) > 1:
