@@ -2,20 +2,25 @@
 
 Owns `Table3Settings`, the item scheme, the resumable sweep (`open_table3_sweep`), the table and `run`.
 
-Two groups, as the paper's Table 3 (tab:learned):
+Two groups, as the paper's Table 3 (tab:learned), each with one reference row the paper does not have:
 
-* the OpenVLA action-token interface: OpenVLA, OpenVLA + Proj., PaCo (paper: N=1200);
+* the OpenVLA action-token interface: OpenVLA, OpenVLA + Proj., PaCo-VLA (paper: N=1200), oracle;
 * the direct learned-action matrix: Diffusion Policy, ACT and Octo, each without and with the projection,
-  and PaCo (paper: N=144).
+  PaCo-VLA (paper: N=144), oracle.
 
 Each direct policy is the committed checkpoint `proposals/direct/checkpoints/<policy>.safetensors`, run
 closed loop by `proposals.direct.engine.ClosedLoop`: it sees the cameras, the instruction, the wrench and
 the pose (never the truth) and sends an end-effector delta pose per 10 Hz period on the POSE route (no
 target labels, no servo corrections, no force post-processing; the governor a monitor with the shield's
 thresholds). "+ Proj." sends each sample's increment through `engine.project_pose_delta` (speed box,
-the governor's velocity scale, the soft-threshold force half-space; see there). "PaCo" is `PACO_SOURCE`
-through the full shield: `proposals.vla` (the learned proposal model) is not on main yet, so it is the
-oracle script (privileged), labelled as such in the table; switching it is changing that one constant.
+the governor's velocity scale, the soft-threshold force half-space; see there). "PaCo" is `PACO_SOURCE`,
+the learned proposal model (`proposals.vla`, "paco-vla") through the full shield, run as Table 1 (bottom)
+and Table 2's live row run it: the cameras of its checkpoint (`checkpoint_camera`), its instruction
+embedding (`checkpoint_embedder`), not privileged (the runner strips `Observation.truth`). "oracle" is
+`REFERENCE_SOURCE`, the oracle script through the same shield (privileged: it reads the target, material and
+fixture shift), an upper bound labelled as such, not PaCo-VLA. Both run in one compiled batch
+(`proposals.switch_source`), on the group's instances and keys. Neither the learned source nor the direct
+policies ever receive the truth (`envs.interface.for_source`).
 
 Items: group g's instance i is `engine.draw_instance(seed, i, "test", GROUP_PURPOSE[g])` (family i mod 3,
 difficulty (i div 3) mod 3, held-out paraphrases and colour/shape combinations), its key
@@ -38,29 +43,41 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import language
+from envs.families import FAMILY_TIME_S, family_config
 from envs.insertion import Failure, InsertionEnv
 from envs.rollout import make_batch_rollout
 from experiments.sweep import code_digest, open_sweep
 from experiments.tables import device_description, provenance
+from paco_jax.config import ShieldConfig
 from paco_jax.reporting import Table, format_p, git_revision, mcnemar_exact, paired_counts, rate_with_interval, write_table
+from proposals import make_source, switch_source
+from proposals.direct.data import shard_digest
+from proposals.direct.engine import ClosedLoop, direct_env_config, draw_instance, instance_batch, run_policy
+from proposals.direct.runner import make_runner
+from proposals.sentence_embeddings import SentenceEmbeddings
+from proposals.vla.checkpoint import DEFAULT_CHECKPOINT
+from proposals.vla.generate import checkpoint_camera, checkpoint_embedder
 
 SWEEP_NAME = "table3"
 TABLE_NAME = "table3"
-ITEM_SCHEME = 1
+ITEM_SCHEME = 2  # 2: the PaCo rows are the learned model, the oracle a reference row of its own
 SPLIT = "test"
-PACO_SOURCE = "oracle"  # the source of the PaCo rows; "paco-vla" once proposals.vla (the learned model) lands
-PACO_LABEL = {"oracle": "PaCo (oracle script through the shield; privileged)",
-              "paco-vla": "PaCo (learned proposal model through the shield)"}
+PACO_SOURCE = "paco-vla"  # the PaCo rows: the learned proposal model (experiments.table2.LIVE_SOURCE)
+REFERENCE_SOURCE = "oracle"  # the reference rows: the oracle script (privileged), not a paper row
+SHIELDED = {"paco": PACO_SOURCE, "oracle": REFERENCE_SOURCE}  # condition -> source through the full shield
+SHIELDED_LABEL = {"paco": "PaCo-VLA (learned proposal model through the shield)",
+                  "oracle": "Oracle script through the shield (privileged reference)"}
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "proposals" / "direct" / "checkpoints"
 GROUPS = {
-    "openvla": ("openvla", "openvla+proj", "paco"),
-    "matrix": ("dp", "dp+proj", "act", "act+proj", "octo", "octo+proj", "paco"),
+    "openvla": ("openvla", "openvla+proj", "paco", "oracle"),
+    "matrix": ("dp", "dp+proj", "act", "act+proj", "octo", "octo+proj", "paco", "oracle"),
 }
 GROUP_TITLES = {"openvla": "OpenVLA action-token interface", "matrix": "Direct learned-action matrix"}
 GROUP_PURPOSE = {"openvla": 20, "matrix": 21}
 PAPER_TRIALS = {"openvla": 1200, "matrix": 144}
 DISPLAY = {"openvla": "OpenVLA", "dp": "DP", "act": "ACT", "octo": "Octo"}
-# The paper's Table 3 (Task, Safe): reported values, shown beside ours, never computed here.
+# The paper's Table 3 (Task, Safe): reported values, shown beside ours, never computed here (the oracle
+# reference rows have none).
 PAPER_TABLE3 = {
     ("openvla", "openvla"): ("0.0000", "0.7308"), ("openvla", "openvla+proj"): ("0.0000", "0.8267"),
     ("openvla", "paco"): ("0.2408", "1.0000"),
@@ -79,6 +96,7 @@ class Table3Settings:
     seed: int = 2026
     chunk: int = 24  # rollouts per compiled batch and saved chunk; must divide both trial counts
     checkpoints: str = str(CHECKPOINT_DIR)
+    max_time_s: float | None = None  # tests, quick looks: every trial's time limit (default the families', 4 s)
 
     def __post_init__(self):
         for name in ("openvla_trials", "matrix_trials", "chunk"):
@@ -91,10 +109,17 @@ class Table3Settings:
                                  "a chunk then holds one condition")
         if not (isinstance(self.seed, int) and 0 <= self.seed <= 2**32 - 1):
             raise ValueError(f"table3 setting seed must be an integer in [0, 2^32 - 1], got {self.seed!r}")
+        if self.max_time_s is not None and not (isinstance(self.max_time_s, (int, float))
+                                                and 0.1 <= self.max_time_s <= FAMILY_TIME_S):
+            raise ValueError(f"table3 setting max_time_s must be None or in [0.1, {FAMILY_TIME_S}] s, "
+                             f"got {self.max_time_s!r}")
         missing = [p for p in self.checkpoint_paths().values() if not Path(p).is_file()]
         if missing:
             raise ValueError(f"table3 setting checkpoints: no checkpoint {missing[0]} (train one with "
                              "`paco train <policy>` or pass the folder that holds <policy>.safetensors)")
+        if not Path(DEFAULT_CHECKPOINT).is_file():
+            raise ValueError(f"table3: the PaCo rows need the learned proposal model's checkpoint {DEFAULT_CHECKPOINT} "
+                             "(train one with `paco train proposal`)")
 
     def trials(self, group: str) -> int:
         return self.openvla_trials if group == "openvla" else self.matrix_trials
@@ -122,11 +147,11 @@ class Table3Settings:
 
 
 def manifest(settings: Table3Settings) -> dict:
-    from proposals.direct.data import shard_digest
     return {"table": TABLE_NAME, "item_scheme": ITEM_SCHEME, "openvla_trials": settings.openvla_trials,
             "matrix_trials": settings.matrix_trials, "seed": settings.seed, "chunk": settings.chunk,
-            "paco_source": PACO_SOURCE, "split": SPLIT,
+            "paco_source": PACO_SOURCE, "reference_source": REFERENCE_SOURCE, "split": SPLIT,
             "checkpoints": {name: shard_digest([path]) for name, path in settings.checkpoint_paths().items()},
+            "paco_checkpoint": shard_digest([str(DEFAULT_CHECKPOINT)]), "max_time_s": settings.max_time_s,
             "x64": bool(jax.config.jax_enable_x64), "platform": jax.default_backend()}
 
 
@@ -141,27 +166,44 @@ def open_table3_sweep(settings: Table3Settings, out_dir, *, fresh: bool = False,
 # ------------------------------------------------------------------------------------------ computing
 
 
-@functools.lru_cache(maxsize=1)
-def _engine():
-    from proposals.direct.engine import ClosedLoop, direct_env_config
-    from proposals.sentence_embeddings import SentenceEmbeddings
-    env = InsertionEnv(direct_env_config())
-    return env, ClosedLoop(env), SentenceEmbeddings()
+def _time_limited(config, max_time_s):
+    return config if max_time_s is None else dataclasses.replace(config, max_time_s=float(max_time_s))
+
+
+@functools.lru_cache(maxsize=2)
+def _engine(max_time_s=None):
+    env = InsertionEnv(_time_limited(direct_env_config(), max_time_s))
+    return env, ClosedLoop(env)
 
 
 @functools.lru_cache(maxsize=1)
-def _paco_rollout():
-    """PaCo reads no frames: its batch runs without the camera (which leaves physics and outcomes
-    bit-identical, tests/test_rollout_camera.py), on the same instances and keys."""
-    from envs.families import family_config
-    from proposals import make_source
-    env = InsertionEnv(family_config())
-    return make_batch_rollout(env, make_source(PACO_SOURCE, env.config.shield))
+def _direct_embed():
+    """The direct policies' instruction encoder (frozen MiniLM, as their demonstrations recorded it)."""
+    return SentenceEmbeddings().embed
 
 
-def instance_inputs(settings: Table3Settings, group: str, instances):
-    from proposals.direct.engine import draw_instance, instance_batch
-    embed = _engine()[2].embed
+def shielded_members(shield: ShieldConfig) -> tuple:
+    """The built sources of the shielded rows, in `SHIELDED` order (the switch's index of a condition)."""
+    return tuple(make_source(source, shield) for source in SHIELDED.values())
+
+
+@functools.lru_cache(maxsize=2)
+def _shielded_rollout(max_time_s=None):
+    """(env, batch rollout) of the PaCo-VLA and oracle rows: one compiled batch over both (a switch), in the
+    families' environment with the learned model's checkpoint cameras, as Table 1 (bottom) runs it."""
+    env = InsertionEnv(_time_limited(family_config(camera=checkpoint_camera()), max_time_s))
+    return env, make_batch_rollout(env, switch_source(shielded_members(env.config.shield), env.config.shield))
+
+
+@functools.lru_cache(maxsize=1)
+def _checkpoint_embed():
+    return checkpoint_embedder()
+
+
+def instance_inputs(settings: Table3Settings, group: str, instances, embed=None):
+    """(TaskParams batch, rollout keys) of `instances` of `group`; `embed` (texts -> (N, 384)) fills the
+    instruction embeddings (default the direct policies' MiniLM encoder)."""
+    embed = _direct_embed() if embed is None else embed
     drawn = [draw_instance(settings.seed, int(i), SPLIT, GROUP_PURPOSE[group]) for i in instances]
     params = instance_batch(drawn, embed)
     root = jax.random.key(settings.seed)
@@ -172,16 +214,17 @@ def instance_inputs(settings: Table3Settings, group: str, instances):
 
 def run_condition(settings: Table3Settings, group: str, condition: str, instances, timing: dict | None = None):
     """Outcome arrays of one condition on `instances` of `group` (one compiled batch)."""
-    from proposals.direct.engine import run_policy
-    from proposals.direct.runner import make_runner
-    params, keys = instance_inputs(settings, group, instances)
-    if condition == "paco":
-        outcomes, _ = _paco_rollout()(params, keys)
+    if condition in SHIELDED:
+        # the learned model's own instruction embedding, as it was trained (the oracle reads none)
+        params, keys = instance_inputs(settings, group, instances, _checkpoint_embed())
+        index = jnp.full(len(instances), list(SHIELDED).index(condition), jnp.int32)
+        outcomes, _ = _shielded_rollout(settings.max_time_s)[1](params, keys, index)
     else:
+        params, keys = instance_inputs(settings, group, instances)
         policy = condition.split("+")[0]
         runner = make_runner(settings.checkpoint_paths()[policy], batch_size=len(instances), device="cpu",
                              seed=settings.seed * 1000 + int(instances[0]))
-        outcomes = run_policy(_engine()[1], runner, params, keys, project=condition.endswith("+proj"), timing=timing)
+        outcomes = run_policy(_engine(settings.max_time_s)[1], runner, params, keys, project=condition.endswith("+proj"), timing=timing)
     return {name: np.asarray(value) for name, value in jax.device_get(outcomes)._asdict().items()}
 
 
@@ -232,8 +275,8 @@ def by_condition(settings: Table3Settings, outcomes: dict) -> dict:
 
 
 def condition_label(condition: str) -> str:
-    if condition == "paco":
-        return PACO_LABEL.get(PACO_SOURCE, PACO_SOURCE)
+    if condition in SHIELDED_LABEL:
+        return SHIELDED_LABEL[condition]
     policy, _, proj = condition.partition("+")
     return DISPLAY[policy] + (" + Proj." if proj else "")
 
@@ -245,7 +288,7 @@ def table3(settings: Table3Settings, outcomes: dict, notes=()) -> Table:
         outcome = per[(group, condition)]
         paco = per[(group, "paco")]
         n = len(outcome["success"])
-        paper = PAPER_TABLE3[(group, condition)]
+        paper = PAPER_TABLE3.get((group, condition))
         is_paco = condition == "paco"
         rows.append([GROUP_TITLES[group], condition_label(condition), str(n),
                      rate_with_interval(int(np.sum(outcome["success"])), n),
@@ -253,22 +296,26 @@ def table3(settings: Table3Settings, outcomes: dict, notes=()) -> Table:
                      "-" if is_paco else _paired(outcome["success"], paco["success"]),
                      "-" if is_paco else _paired(outcome["safety_success"], paco["safety_success"]),
                      f"{np.mean(outcome['peak_force']):.1f}", f"{np.mean(outcome['peak_held_force']):.1f}",
-                     f"{paper[0]} / {paper[1]} (N={PAPER_TRIALS[group]})", _failures(outcome)])
+                     f"{paper[0]} / {paper[1]} (N={PAPER_TRIALS[group]})" if paper else "- (no such row)",
+                     _failures(outcome)])
     text = [
         (f"Instances: held-out ('test' split: paraphrases and colour/shape combinations held out) family instances, "
          f"family i mod 3, difficulty (i div 3) mod 3; {settings.openvla_trials} for the OpenVLA group, "
          f"{settings.matrix_trials} for the matrix, seed {settings.seed}; every condition of a group runs the same "
-         "instances with the same keys."),
+         "instances with the same keys"
+         + (f"; trials cut at {settings.max_time_s:g} s (a quick look, not the families' {FAMILY_TIME_S:g} s)."
+            if settings.max_time_s is not None else ".")),
         ("Direct policies: the committed checkpoints (proposals/direct/checkpoints), trained on successful "
          "oracle-shielded demonstrations; closed loop at 10 Hz on the POSE route (an end-effector delta pose per "
          "period, spread over its 25 control samples, tracked by the servo with no admittance port); the governor "
          "monitors with the shield's thresholds; no privileged labels, servo corrections or force post-processing. "
          "+ Proj.: every sample's increment projected by proposals.direct.engine.project_pose_delta (speed box, "
          "the governor's velocity scale, no push into a lateral force past the soft threshold)."),
-        (f"PaCo: source '{PACO_SOURCE}' through the full shield"
-         + (" - the oracle script (privileged: reads the target, material and fixture shift); the learned proposal "
-            "model (proposals.vla) is not on main yet, so this row is an upper bound, not PaCo-VLA."
-            if PACO_SOURCE == "oracle" else ".")),
+        (f"PaCo-VLA: source '{PACO_SOURCE}', the learned proposal model (proposals/vla/checkpoints), through the "
+         "full shield, with its checkpoint's cameras and instruction embedding; not privileged (it never sees the "
+         f"truth). Oracle: source '{REFERENCE_SOURCE}', the oracle script through the same shield, privileged (it "
+         "reads the target, material and fixture shift): an upper bound, not a row of the paper. Rows are compared "
+         "with the PaCo-VLA row."),
         ("Task: inserted to depth, lateral error <= 0.5 mm, no stop, no part overload. Safe: no stop, no hard "
          "force/torque event, no contact force held above the part's limit (rubber 3.5 N, plastic 6.5 N, metal "
          "40 N), no passivity violation. Wilson 95% intervals. vs PaCo: b = trials this row succeeded and PaCo "
@@ -281,7 +328,8 @@ def table3(settings: Table3Settings, outcomes: dict, notes=()) -> Table:
                  provenance=provenance(settings.seed, git=", ".join(sorted(set(notes))) or git_revision(),
                                        command=False, wall_clock=False, openvla_trials=settings.openvla_trials,
                                        matrix_trials=settings.matrix_trials, chunk=settings.chunk,
-                                       paco_source=PACO_SOURCE))
+                                       paco_source=PACO_SOURCE, reference_source=REFERENCE_SOURCE,
+                                       **({} if settings.max_time_s is None else {"max_time_s": settings.max_time_s})))
 
 
 def run(settings: Table3Settings, out_dir: Path, *, sweep=None, fresh: bool = False, progress: bool = True) -> Table:
@@ -311,4 +359,4 @@ def run(settings: Table3Settings, out_dir: Path, *, sweep=None, fresh: bool = Fa
     return table
 
 
-__all__ = ["Table3Settings", "run", "table3", "open_table3_sweep", "language"]
+__all__ = ["Table3Settings", "run", "table3", "open_table3_sweep", "shielded_members", "language"]

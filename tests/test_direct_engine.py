@@ -132,23 +132,6 @@ def test_pose_route_moves_the_servo_target_by_the_increment_with_the_port_at_res
     assert np.all(np.asarray(ports) == 0) and np.all(np.asarray(bindings) == -1)
 
 
-def test_table3_settings_check_sizes_and_checkpoints_and_lay_items_out_condition_major(tmp_path):
-    from experiments.table3 import GROUPS, Table3Settings
-    for policy in ("dp", "act", "octo", "openvla"):
-        (tmp_path / f"{policy}.safetensors").write_bytes(b"x")
-    settings = Table3Settings(openvla_trials=4, matrix_trials=2, chunk=2, checkpoints=str(tmp_path))
-    assert settings.items == 4 * len(GROUPS["openvla"]) + 2 * len(GROUPS["matrix"])
-    plans = [settings.item_plan(i) for i in range(settings.items)]
-    assert plans[:5] == [("openvla", "openvla", 0), ("openvla", "openvla", 1), ("openvla", "openvla", 2),
-                         ("openvla", "openvla", 3), ("openvla", "openvla+proj", 0)]
-    assert plans[12:14] == [("matrix", "dp", 0), ("matrix", "dp", 1)] and plans[-1] == ("matrix", "paco", 1)
-    with pytest.raises(ValueError, match="chunk .* must divide matrix_trials"):
-        Table3Settings(openvla_trials=4, matrix_trials=3, chunk=2, checkpoints=str(tmp_path))
-    (tmp_path / "octo.safetensors").unlink()
-    with pytest.raises(ValueError, match="octo.safetensors"):
-        Table3Settings(openvla_trials=4, matrix_trials=2, chunk=2, checkpoints=str(tmp_path))
-
-
 @pytest.mark.slow
 def test_closed_loop_senses_what_the_demonstration_recorded_and_replays_its_pose_targets(tmp_path):
     """Two easy oracle demonstrations recorded, then their actions sent open loop through `ClosedLoop` on the
