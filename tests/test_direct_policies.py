@@ -2,7 +2,7 @@
 
 * Learning: each policy's `ci` preset trains on 240 synthetic episodes and its held-out next-action MSE must be
   under half the mean-action predictor's (the task needs vision and language: the instructed port's colour
-  picks the target among three). The slowest tests of the suite (about 30-60 s each on 2 CPU cores).
+  picks the target among three). Slow (1.5-6 min each on the shared 2-core CPU: `-m slow`).
 * Checkpoints: save/load gives bit-identical actions through the runner; the `cpu` presets fit the 10 MB
   checkpoint budget.
 * Runner: an instance reset in the middle of a batch behaves exactly as a fresh runner for that instance.
@@ -68,6 +68,7 @@ def stack(observations):
 LEARNING_POLICIES = tuple(name for name in POLICY_NAMES if name != "openvla")
 
 
+@pytest.mark.slow  # 1.5-6 min each on the shared 2-core CPU (measured 2026-12-15, one torch thread)
 @pytest.mark.parametrize("policy_name", LEARNING_POLICIES)
 def test_ci_preset_learns_the_task_well_below_the_mean_action_predictor(policy_name, synthetic_shards, tmp_path):
     train_shards, val_shards = synthetic_shards
@@ -173,25 +174,35 @@ def test_gpu_preset_builds_for_64_px_frames_and_takes_a_finite_training_step(pol
     assert chunk.shape[0] == 2 and chunk.shape[-1] == 6 and torch.isfinite(chunk).all()
 
 
+def instance_one_actions(policy, episodes, *, reset: bool) -> torch.Tensor:
+    """Instance 1's actions at steps 4..11 of a batch of three in which it restarts its episode at step 4
+    (with or without the runner's reset of that instance)."""
+    batched = make_runner(policy, batch_size=3, device="cpu")
+    actions = []
+    for step in range(12):
+        if step == 4 and reset:
+            batched.reset(torch.tensor([False, True, False]))
+        observation = stack([episodes[0][step], episodes[1][step - 4 if step >= 4 else step], episodes[2][step]])
+        actions.append(batched.act(observation)[1])
+    return torch.stack(actions[4:])
+
+
 @pytest.mark.parametrize("policy_name", ["act", "openvla"])  # the deterministic ones: no sampling noise
 def test_an_instance_reset_mid_batch_acts_exactly_as_a_fresh_runner(policy_name, synthetic_shards):
+    """ACT keeps state between queries (its temporal ensemble of earlier chunks): without the reset the
+    restarted instance acts differently, so the check would catch a missing reset. OpenVLA keeps none (one
+    observation, one action): its case checks only that a batch acts per instance as a runner of one."""
     train_shards, val_shards = synthetic_shards
     dataset = DemonstrationSet.from_shards(train_shards)
+    torch.manual_seed(0)  # the initial weights do not depend on the tests that ran before
     policy = policy_class(policy_name)(preset(policy_name, "ci")[0], dataset.shape)
     policy.fit_normalisers(dataset)
     episodes = [episode_observations(val_shards[0], i, 12) for i in range(3)]
-    batched = make_runner(policy, batch_size=3, device="cpu")
-    batched_actions = []
-    for step in range(12):
-        if step == 4:
-            batched.reset(torch.tensor([False, True, False]))
-        # Instance 1 restarts its episode at step 4.
-        observation = stack([episodes[0][step], episodes[1][step - 4 if step >= 4 else step], episodes[2][step]])
-        batched_actions.append(batched.act(observation)[1])
     fresh = make_runner(policy, batch_size=1, device="cpu")
-    fresh_actions = [fresh.act(episodes[1][step]) for step in range(8)]
-    assert torch.allclose(torch.stack(batched_actions[4:]), torch.cat(fresh_actions), atol=1e-5)
-    assert not torch.allclose(torch.stack(batched_actions[4:]), torch.stack(batched_actions[:8]), atol=1e-5)
+    fresh_actions = torch.cat([fresh.act(episodes[1][step]) for step in range(8)])
+    assert torch.allclose(instance_one_actions(policy, episodes, reset=True), fresh_actions, atol=1e-5)
+    if policy_name == "act":
+        assert not torch.allclose(instance_one_actions(policy, episodes, reset=False), fresh_actions, atol=1e-5)
 
 
 def test_cli_trains_and_writes_checkpoint_curves_and_metrics(synthetic_shards, tmp_path, capsys):

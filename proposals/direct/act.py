@@ -232,7 +232,9 @@ class ActionChunkingTransformer(DirectPolicy):
 PRESETS = {
     "ci": (ACTConfig(chunk_size=10, hidden_dim=64, heads=4, feedforward_dim=128, encoder_layers=2,
                      decoder_layers=1, cvae_encoder_layers=1, trunk_widths=(8, 16, 32), dropout=0.0),
-           TrainSettings(steps=600, batch_size=64, learning_rate=1e-3, weight_decay=1e-4, schedule="cosine",
+           # 1000 steps at 3e-3: 0.25x the mean predictor's held-out MSE on the synthetic task (600 at 1e-3: 0.59x,
+           # 1500 at 1e-3: 0.45x; shared 2-core CPU, one thread, tests/test_direct_policies.py)
+           TrainSettings(steps=1000, batch_size=64, learning_rate=3e-3, weight_decay=1e-4, schedule="cosine",
                          warmup_steps=50, grad_clip_norm=1.0, validate_every=100, validation_windows=128,
                          final_validation_windows=512)),
     "cpu": (ACTConfig(chunk_size=16, hidden_dim=96, heads=4, feedforward_dim=384, encoder_layers=3,

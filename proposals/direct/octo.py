@@ -295,7 +295,9 @@ class Octo(DirectPolicy):
 PRESETS = {
     "ci": (OctoConfig(token_dim=64, layers=2, heads=4, stem_widths=(8, 16, 32), head_hidden_dim=128,
                       diffusion_samples=4, prediction_type="sample"),
-           TrainSettings(steps=600, batch_size=64, learning_rate=2e-3, weight_decay=0.1, schedule="rsqrt",
+           # 1000 steps: 0.38x the mean predictor's held-out MSE on the synthetic task (600: 0.69x; shared
+           # 2-core CPU, one thread, tests/test_direct_policies.py)
+           TrainSettings(steps=1000, batch_size=64, learning_rate=2e-3, weight_decay=0.1, schedule="rsqrt",
                          warmup_steps=100, grad_clip_norm=1.0, validate_every=100, validation_windows=128,
                          final_validation_windows=512)),
     "cpu": (OctoConfig(token_dim=96, layers=4, heads=4, stem_widths=(16, 32, 64), head_hidden_dim=192,
