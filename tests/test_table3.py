@@ -5,7 +5,7 @@
 * Rows: the PaCo rows are the learned proposal model ("paco-vla", not privileged) and the oracle script is a
   reference row of its own (privileged), never labelled PaCo-VLA; the oracle has no paper value; the table is
   built from the outcomes as given (McNemar against the PaCo-VLA row on the same instances).
-* End to end (the one real run, kept in the CI suite, about 3 min): `table3.run` on one instance per
+* End to end (the one real run, kept in the CI suite, 3-5 min): `table3.run` on one instance per
   condition, 2 s trials: every condition rolls out (12 chunks), the tables are written, the oracle reaches
   contact, and at trace time neither the learned source nor the direct policies' sensing and projection
   were handed `Observation.truth`, while the oracle was.
@@ -99,8 +99,9 @@ def test_the_table_reports_the_outcomes_it_is_given_against_the_paco_vla_row(tmp
 
 def test_table3_runs_every_condition_end_to_end_and_no_sensed_source_sees_the_truth(tmp_path, monkeypatch):
     """One instance per condition and group (a binding instance, easy), 2 s trials, the committed
-    checkpoints: one real rollout per condition (171 s measured on the shared 2-core VM, two compiles: the
-    direct closed loop and the shielded switch). The oracle reaches contact in both groups (a real plant)."""
+    checkpoints: one real rollout per condition (171-283 s measured on the shared 2-core VM at load 2-7; two
+    compiles: the direct closed loop and the shielded switch). The oracle reaches contact in both groups (a
+    real plant)."""
     seen = {"paco": [], "oracle": [], "sensing": [], "projection": []}
 
     def spying(source, key):
