@@ -6,6 +6,7 @@
     paco run insertion           the MJX insertion environment's nominal-source table (easy/medium/hard)
     paco run families            the semantic task families: oracle vs nonsemantic, the material matrix
     paco run table2              Table 2, the counterfactual semantic sweep (11 modes x 3 families x 3 levels)
+    paco run table3              Table 3, direct learned-action policies (OpenVLA, DP, ACT, Octo) vs PaCo
     paco run ev                  the EV charging-gun transfer task: oracle vs nonsemantic (8 per difficulty on CPU)
     paco run all                 every table that exists
     paco view --trial oracle:17  rerun one trial of a controllers sweep, write its rerun .rrd, open it
@@ -16,12 +17,15 @@
     paco data proposal ...       the learned proposal model's training data from the engine (`proposals.vla.generate`)
     paco train proposal ...      train it (`proposals.vla.train`)
     paco eval proposal ...       evaluate it on held-out rows, or --closed-loop against the oracle (`proposals.vla.evaluate`)
+    paco train dp|act|octo|openvla --data DEMOS --val DEMOS --out DIR   a direct learned-action policy
+    paco train demos --out DEMOS  record the direct policies' demonstrations (`proposals.direct.cli`)
 
 `--trials` depends on the table: insertion trials per difficulty (default 64); controller trials per
 controller (default 192, the paper's size, on an accelerator, 48 on a CPU so that the main command
 finishes in minutes on two cores; `--full` asks for 192 anywhere); Table 2 paired replicates per family and
-difficulty (default 16, the paper's 1584 trials, on an accelerator or with `--full`, 2 on a CPU). The
-controller and Table 2 sweeps are resumable: they live in `<out>/table1_bottom/` and `<out>/table2/`, killed
+difficulty (default 16, the paper's 1584 trials, on an accelerator or with `--full`, 2 on a CPU); Table 3
+trials per condition (default 24 in both groups, `--full` the paper's 1200 and 144). The controller, Table 2
+and Table 3 sweeps are resumable: they live in `<out>/table1_bottom/`, `<out>/table2/` and `<out>/table3/`, killed
 and started again with the same options they compute only what is missing and write the same tables; with
 other options they refuse (use another --out, or --fresh).
 
@@ -49,14 +53,16 @@ TABLES = {
     "families": "the semantic task families: oracle vs nonsemantic per family and difficulty, the material matrix",
     "ev": "the EV charging-gun transfer task: oracle vs nonsemantic per difficulty (not in all)",
     "table2": "Table 2: the counterfactual semantic sweep, 11 modes x 3 families x 3 difficulties, paired",
-    "all": "every table: table1 (both halves), insertion, families, table2",
+    "table3": "Table 3: direct learned-action policies (OpenVLA tokens; DP, ACT, Octo +/- Proj.) vs PaCo",
+    "all": "every table: table1 (both halves), insertion, families, table2, table3",
 }
 PARTS = {"ev": ("ev",), "table1": ("contract", "controllers"), "contract": ("contract",), "controllers": ("controllers",),
-         "insertion": ("insertion",), "families": ("families",), "table2": ("table2",),
-         "all": ("contract", "controllers", "insertion", "families", "table2")}
+         "insertion": ("insertion",), "families": ("families",), "table2": ("table2",), "table3": ("table3",),
+         "all": ("contract", "controllers", "insertion", "families", "table2", "table3")}
 TABLE2_SWEEP = "table2"  # experiments.table2.SWEEP_NAME
 PAPER_TABLE2_REPLICATES, CPU_TABLE2_REPLICATES = 16, 2  # per family x difficulty: 1584 and 198 trials
 CPU_TABLE2_CHUNK, ACCELERATOR_TABLE2_CHUNK = 99, 792
+TABLE3_TRIALS = {"cpu": (24, 24, 24), "full": (1200, 144, 48)}  # (OpenVLA group, matrix, chunk)
 FAMILY_TRIALS = {"cpu": (8, 4), "accelerator": (48, 12), "full": (48, 12)}  # (per family x difficulty, matrix)
 INSERTION_TRIALS = 64  # per difficulty
 PAPER_CONTROLLER_TRIALS = 192  # per controller, the paper's Table 1 bottom
@@ -108,15 +114,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"controllers: matched trials per controller (default {PAPER_CONTROLLER_TRIALS} on an "
                      f"accelerator, {CPU_CONTROLLER_TRIALS} on CPU); insertion: trials per difficulty (default "
                      f"{INSERTION_TRIALS}); table2: paired replicates per family and difficulty (default "
-                     f"{PAPER_TABLE2_REPLICATES} on an accelerator, {CPU_TABLE2_REPLICATES} on CPU)")
+                     f"{PAPER_TABLE2_REPLICATES} on an accelerator, {CPU_TABLE2_REPLICATES} on CPU); table3: trials per "
+                     f"condition of both groups (default {TABLE3_TRIALS['cpu'][0]})")
     run.add_argument("--full", action="store_true",
                      help=f"the paper's sizes on any device: controllers {PAPER_CONTROLLER_TRIALS} trials each, table2 "
-                     f"{PAPER_TABLE2_REPLICATES} replicates (1584 trials)")
+                     f"{PAPER_TABLE2_REPLICATES} replicates (1584 trials), table3 {TABLE3_TRIALS['full'][0]} (OpenVLA group) "
+                     f"and {TABLE3_TRIALS['full'][1]} (matrix) trials per condition")
     run.add_argument("--chunk", type=_positive_int("--chunk", 1, 10**6), default=None,
                      help=f"controllers: rollouts per compiled batch and saved chunk (default {CPU_CHUNK} on CPU, "
-                     f"{ACCELERATOR_CHUNK} on an accelerator)")
+                     f"{ACCELERATOR_CHUNK} on an accelerator); table3: per chunk, dividing both trial counts")
     run.add_argument("--fresh", action="store_true",
-                     help="delete the stored sweeps (controllers, families, table2) in --out and start them over")
+                     help="delete the stored sweeps (controllers, families, table2, table3) in --out and start them over")
     run.add_argument("--live", choices=("auto", "vla", "stand-in"), default="auto",
                      help="table2: the live L+V source: the learned model (vla), or the privileged ideal-parse "
                      "stand-in; auto (default): the model where it loads, else the stand-in")
@@ -153,7 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_parser("serve", help="proposal server: paco serve proposal --source NAME --port N "
                         "(see paco serve -h)")
     for verb, text in PROPOSAL_VERBS.items():
-        commands.add_parser(verb, help=f"paco {verb} proposal: {text[1]} (see paco {verb} proposal -h)")
+        extra = (" | paco train dp|act|octo|openvla|demos: a direct learned-action policy or its demonstrations"
+                 if verb == "train" else "")
+        commands.add_parser(verb, help=f"paco {verb} proposal: {text[1]} (see paco {verb} proposal -h){extra}")
     return parser
 
 
@@ -218,6 +228,11 @@ def run_tables(parser, args) -> int:
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     parts = PARTS[args.table]
+    if "table3" in parts:  # checked before the first table runs, as the sweeps' settings
+        try:
+            table3_settings = table3_settings_from(args)
+        except ValueError as error:
+            return _fail(parser, error)
     sweep = None
     if "controllers" in parts:  # its settings and any stored sweep are checked before the first table runs
         from experiments import controllers
@@ -270,6 +285,11 @@ def run_tables(parser, args) -> int:
         if "table2" in parts:
             print()
             table2.run(table2_settings, args.out, sweep=table2_sweep)
+        if "table3" in parts:
+            from experiments import table3
+
+            print()
+            table3.run(table3_settings, args.out, fresh=args.fresh)
         if "ev" in parts:
             from experiments import ev
 
@@ -303,6 +323,20 @@ def table2_settings_from(args, accelerator: bool):
         chunk = ACCELERATOR_TABLE2_CHUNK if accelerator else CPU_TABLE2_CHUNK
     live = LIVE_SOURCE if args.live == "vla" else args.live  # the option's short name for the learned model
     return Table2Settings(replicates=replicates, seed=args.seed, chunk=chunk, live=live)
+
+
+def table3_settings_from(args):
+    """Table 3's settings from the options: `--trials` is trials per condition of both groups and `--chunk`
+    rollouts per saved chunk (both only where the table run is table3 itself); `--full` the paper's sizes."""
+    from experiments.table3 import Table3Settings
+
+    openvla_trials, matrix_trials, chunk = TABLE3_TRIALS["full" if args.full else "cpu"]
+    if args.trials is not None and args.table == "table3":
+        openvla_trials = matrix_trials = args.trials
+        chunk = args.chunk or args.trials
+    elif args.chunk is not None and args.table == "table3":
+        chunk = args.chunk
+    return Table3Settings(openvla_trials=openvla_trials, matrix_trials=matrix_trials, seed=args.seed, chunk=chunk)
 
 
 def view_trial(parser, args) -> int:
@@ -389,6 +423,10 @@ def main(argv=None) -> int:
         from experiments.cli import robot
 
         return robot.main(argv[1:])
+    if argv[:1] == ["train"] and argv[1:2] and argv[1] in ("dp", "act", "octo", "openvla", "demos"):
+        from proposals.direct import cli as direct_cli  # torch only; JAX for demos
+
+        return direct_cli.main(argv[1:] if argv[1] == "demos" else argv)
     if argv[:1] == ["serve"]:  # delegated whole, as robot: the server imports no JAX (and needs the serve extra)
         from hardware import serve_cli
 
