@@ -112,7 +112,8 @@ def env_and_shield(env, states, repeats):
 
     def shield_only(state, key):
         out, _ = source.propose(env.observe(state), key, scripted)
-        inputs = env._shield_input(state.shield, out, state.wrench, state.port_position, state.port_velocity,
+        inputs = env._shield_input(state.shield, out, state.wrench, state.wrench_stamp_s, state.port_position,
+                                   state.port_velocity,
                                    state.time_s, state.params.context_id, env.config.scene.num_ports)
         return shield_step(env.config.shield, state.shield, inputs)
 

@@ -116,6 +116,7 @@ class SceneConfig:
     solver_iterations: int = 4
     line_search_iterations: int = 6
     max_contact_points: int = -1  # MJX: keep only the deepest N contacts (-1: all)
+    cone: str = "pyramidal"  # friction cone: "pyramidal" (4 rows per condim-3 contact) or "elliptic" (3 rows)
     # Pins (the EV charging gun, `EV_GUN_SCENE`): x offsets of square pins on the connector's front face, on a
     # line along x through its axis; () is the plain box peg. With pins the tip (TCP) is at the pins' tips,
     # the peg (the gun's nose) starts `pin_length_m` above it, and every port's floor is a plate
@@ -156,6 +157,8 @@ class SceneConfig:
         if not (isinstance(self.max_contact_points, int) and (self.max_contact_points == -1
                                                               or self.max_contact_points >= 1)):
             fail("max_contact_points", "-1 or an integer >= 1", self.max_contact_points)
+        if self.cone not in ("pyramidal", "elliptic"):
+            fail("cone", '"pyramidal" or "elliptic"', self.cone)
         if not isinstance(self.pins, tuple) or not all(isinstance(x, (int, float)) and math.isfinite(x)
                                                       for x in self.pins):
             fail("pins", "a tuple of finite x offsets (m)", self.pins)
@@ -411,7 +414,7 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
     overview_camera, wrist_camera = camera_mounts(config)
     lines = [
         '<mujoco model="paco_connector_insertion">',
-        f'  <option timestep="{config.timestep_s}" integrator="implicitfast" cone="pyramidal" solver="Newton"'
+        f'  <option timestep="{config.timestep_s}" integrator="implicitfast" cone="{config.cone}" solver="Newton"'
         f' iterations="{config.solver_iterations}" ls_iterations="{config.line_search_iterations}"/>',
         '  <size memory="4M"/>',
     ]
