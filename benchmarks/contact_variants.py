@@ -40,6 +40,9 @@ BUILT_IN = {
     "mcp16": dict(max_contact_points=16),
     "mcp24": dict(max_contact_points=24),
     "elliptic": dict(cone="elliptic"),
+    "pairs8": dict(collide_pairs=8),
+    "pairs6": dict(collide_pairs=6),
+    "pairs4": dict(collide_pairs=4),
 }
 
 
@@ -84,7 +87,7 @@ def summary(outcome) -> dict:
     o = jax.device_get(outcome)
     return dict(success=np.asarray(o.success).astype(bool), failure=np.asarray(o.failure),
                 depth=np.asarray(o.depth), peak_force=np.asarray(o.peak_force),
-                violations=np.asarray(o.passivity_violations))
+                violations=np.asarray(o.passivity_violations), overflow=np.asarray(o.contact_overflow))
 
 
 def against(result: dict, base: dict) -> dict:
@@ -94,7 +97,8 @@ def against(result: dict, base: dict) -> dict:
                 max_depth_change_mm=float(np.max(np.abs(result["depth"] - base["depth"])) * 1e3),
                 median_peak_force_change=float(np.median(np.abs(result["peak_force"] - base["peak_force"])
                                                          / np.maximum(base["peak_force"], 1e-3))),
-                violations=int(result["violations"].sum()))
+                violations=int(result["violations"].sum()),
+                overflow_trials=int(np.sum(result["overflow"] > 0)), overflow_substeps=int(result["overflow"].sum()))
 
 
 def run_variant(changes: dict, args) -> dict:
@@ -167,10 +171,11 @@ def main(argv=None):
                 f" (ncon {row['ncon']}, nefc {row['nefc']}, compile {row['compile_s']:.0f} s, load {row['load_average']:.1f}); nominal "
                 f"{row['nominal']['success']}/{row['nominal']['trials']} ({row['nominal']['success_changed']} changed,"
                 f" depth {row['nominal']['max_depth_change_mm']:.3f} mm, peak force "
-                f"{100 * row['nominal']['median_peak_force_change']:.1f}%)")
+                f"{100 * row['nominal']['median_peak_force_change']:.1f}%, overflow in {row['nominal']['overflow_trials']})")
         if "oracle" in row:
             line += (f"; oracle {row['oracle']['success']}/{row['oracle']['trials']} "
-                     f"({row['oracle']['success_changed']} changed, violations {row['oracle']['violations']})")
+                     f"({row['oracle']['success_changed']} changed, violations {row['oracle']['violations']}, "
+                     f"overflow in {row['oracle']['overflow_trials']})")
         print(line, flush=True)
     if args.json:
         with open(args.json, "w") as handle:

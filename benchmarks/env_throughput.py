@@ -125,12 +125,19 @@ def c_mujoco_rate(env, steps: int, batch: int, threads: int):
 
 
 def main(argv=None):
+    from envs.scene import SceneConfig
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024, 4096])
     parser.add_argument("--steps", type=int, default=250, help="control samples per rollout (4 physics steps each)")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--no-chamfer", action="store_true", help="5 boxes per port instead of 13")
     parser.add_argument("--max-contact-points", type=int, default=-1)
+    parser.add_argument("--collide-pairs", type=int, default=SceneConfig.collide_pairs,
+                        help="collide only the k collider boxes nearest the connector (envs.contact; 0: every pair)")
+    parser.add_argument("--solver-iterations", type=int, default=SceneConfig.solver_iterations)
+    parser.add_argument("--ls-iterations", type=int, default=SceneConfig.line_search_iterations)
+    parser.add_argument("--cone", choices=("pyramidal", "elliptic"), default=SceneConfig.cone)
     parser.add_argument("--c-batch", type=int, default=1024)
     parser.add_argument("--c-threads", type=int, default=os.cpu_count())
     parser.add_argument("--skip-shield", action="store_true")
@@ -143,14 +150,17 @@ def main(argv=None):
         parser.error("--batches must be >= 1")
 
     from envs.insertion import EnvConfig, InsertionEnv
-    from envs.scene import SceneConfig
 
-    env = InsertionEnv(EnvConfig(scene=SceneConfig(chamfered=not args.no_chamfer,
-                                                   max_contact_points=args.max_contact_points)))
+    scene = SceneConfig(chamfered=not args.no_chamfer, max_contact_points=args.max_contact_points,
+                        collide_pairs=args.collide_pairs, solver_iterations=args.solver_iterations,
+                        line_search_iterations=args.ls_iterations, cone=args.cone)
+    env = InsertionEnv(EnvConfig(scene=scene))
     device = jax.devices()[0]
     info = dict(backend=jax.default_backend(), device=device.device_kind, devices=len(jax.devices()),
                 cpu=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), jax=jax.__version__,
-                chamfered=not args.no_chamfer, max_contact_points=args.max_contact_points, steps=args.steps,
+                chamfered=not args.no_chamfer, max_contact_points=args.max_contact_points,
+                collide_pairs=args.collide_pairs, solver_iterations=args.solver_iterations,
+                line_search_iterations=args.ls_iterations, cone=args.cone, steps=args.steps,
                 date=time.strftime("%Y-%m-%d"), ncon_pairs=int(env.mj_model.ngeom))
     print(json.dumps(info))
     baseline = c_mujoco_rate(env, args.steps, args.c_batch, args.c_threads)

@@ -41,6 +41,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs import contact
 from envs.camera import RolloutCamera, SceneCameras, Views, part_finish, render_views, sensed
 from envs.interface import Route, as_command
 from envs.model import SceneIndex, instance_model
@@ -154,6 +155,7 @@ class Metrics(NamedTuple):
     done: jax.Array  # bool
     failure: jax.Array  # int32 Failure, valid once done
     steps: jax.Array  # int32 samples taken
+    contact_overflow: jax.Array  # int32 substeps where more collider boxes could touch than `collide_pairs` collide
 
 
 class SampleRecord(NamedTuple):
@@ -215,6 +217,8 @@ class Outcome(NamedTuple):
     binding: jax.Array  # int32 the binding the shield committed at the end (-1: no proposal ever accepted); it
     #                     locks at `ShieldConfig.binding_lock_stage`, so it is the port the trial acted on
     accepted_any: jax.Array  # bool: some proposal passed the gate during the trial
+    contact_overflow: jax.Array  # int32 physics substeps where a collider box left out by `SceneConfig.collide_pairs`
+    #                              could touch the connector (0: the culled contacts were exact throughout)
 
 
 
@@ -377,7 +381,7 @@ class InsertionEnv:
         data = mjx.make_data(model)
         data = data.replace(qpos=data.qpos.at[:6].set(start), ctrl=start,
                             mocap_pos=self.mocap_positions(params, 0.0, active).astype(dtype))
-        data = mjx.forward(model, data)
+        data = contact.forward(model, data, self.index.peg_geom, cfg.scene.collide_pairs)
         tare = self._raw_sensor(data) + params.sensor_bias.astype(dtype)
         shield = shield_init(cfg.shield, dtype)
         zeros6 = jnp.zeros(6, dtype)
@@ -389,7 +393,7 @@ class InsertionEnv:
                           events=jnp.int32(0), hard_events=jnp.int32(0), violations=jnp.int32(0), contract_violations=jnp.int32(0),
                           accepted_any=jnp.asarray(False), insert_time_s=inf, depth=depth, lateral_error=lateral,
                           wrong_port=jnp.asarray(False), done=jnp.asarray(False), failure=jnp.int32(Failure.NONE),
-                          steps=jnp.int32(0))
+                          steps=jnp.int32(0), contact_overflow=jnp.int32(0))
         placeholder = self._placeholder_trace(shield)
         last = SampleRecord(shield=placeholder, wrench=zeros6, pose=self.tip_pose(data), reference=start,
                             command=start, depth=depth, lateral_error=lateral, done=jnp.asarray(False),
@@ -513,16 +517,22 @@ class InsertionEnv:
         noise_std = jnp.asarray(cfg.sensor_noise, dtype)
         bias = params.sensor_bias.astype(dtype)
 
+        pairs, peg = cfg.scene.collide_pairs, self.index.peg_geom
+        boxes = tuple(range(self.index.collider_geom_start, self.index.collider_geom_start + self.index.geoms_per_port))
+
         def substep(carry, substep_key):
-            data, sensor = carry
+            data, sensor, overflow = carry
             data = data.replace(ctrl=command, mocap_pos=self.mocap_positions(params, data.time, active).astype(dtype))
-            data = mjx.step(model, data)
+            data = contact.step(model, data, peg, pairs)
+            if pairs:  # data's geom poses are those its collision used (kinematics runs before the integration)
+                overflow = overflow + (contact.unchecked_boxes(model, data, peg, boxes, pairs) > 0).astype(jnp.int32)
             raw = self._raw_sensor(data) + bias + noise_std * jax.random.normal(substep_key, (6,), dtype)
             sensor = sensor + self._alpha * (raw - sensor)
-            return (data, sensor), None
+            return (data, sensor, overflow), None
 
         key, noise_key, dropout_key = jax.random.split(state.key, 3)
-        (data, sensor), _ = jax.lax.scan(substep, (state.data, state.sensor), jax.random.split(noise_key, cfg.substeps))
+        (data, sensor, overflow), _ = jax.lax.scan(substep, (state.data, state.sensor, state.metrics.contact_overflow),
+                                                   jax.random.split(noise_key, cfg.substeps))
         measured = self.contact_wrench(data, sensor, state.tare)
         new_time = time_s + jnp.asarray(cfg.control_dt_s, dtype)
         wrench, wrench_stamp, ft_dropout = self._ft_link(state, measured, new_time, dropout_key)
@@ -562,7 +572,8 @@ class InsertionEnv:
             violations=violations, contract_violations=m.contract_violations + contract_violation.astype(jnp.int32),
             accepted_any=accepted_any,
             insert_time_s=jnp.where(reached & ~jnp.isfinite(m.insert_time_s), new_time, m.insert_time_s),
-            depth=depth, lateral_error=lateral, wrong_port=wrong, done=done, failure=failure, steps=m.steps + 1)
+            depth=depth, lateral_error=lateral, wrong_port=wrong, done=done, failure=failure, steps=m.steps + 1,
+            contact_overflow=overflow)
         record = SampleRecord(shield=trace, wrench=state.wrench, pose=self.tip_pose(data), reference=reference,
                               command=command, depth=depth, lateral_error=lateral, done=done,
                               active_port=active, port_position=state.port_position,
@@ -604,7 +615,7 @@ class InsertionEnv:
                        governor_events=m.events, hard_events=m.hard_events, passivity_violations=m.violations,
                        contract_violations=m.contract_violations,
                        time_to_insert_s=m.insert_time_s, steps=m.steps, binding=state.shield.binding,
-                       accepted_any=m.accepted_any)
+                       accepted_any=m.accepted_any, contact_overflow=m.contact_overflow)
 
 
 def c_model_with_params(env: InsertionEnv, params: TaskParams, active=None) -> mujoco.MjModel:

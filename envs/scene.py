@@ -116,6 +116,9 @@ class SceneConfig:
     solver_iterations: int = 4
     line_search_iterations: int = 6
     max_contact_points: int = -1  # MJX: keep only the deepest N contacts (-1: all)
+    # MJX: collide the connector with only the k collider boxes nearest it (`envs.contact`; 0: every pair, MJX's
+    # own driver). Exact while at most k boxes can touch (`Outcome.contact_overflow` counts the substeps that broke it).
+    collide_pairs: int = 0
     cone: str = "pyramidal"  # friction cone: "pyramidal" (4 rows per condim-3 contact) or "elliptic" (3 rows)
     # Pins (the EV charging gun, `EV_GUN_SCENE`): x offsets of square pins on the connector's front face, on a
     # line along x through its axis; () is the plain box peg. With pins the tip (TCP) is at the pins' tips,
@@ -157,6 +160,10 @@ class SceneConfig:
         if not (isinstance(self.max_contact_points, int) and (self.max_contact_points == -1
                                                               or self.max_contact_points >= 1)):
             fail("max_contact_points", "-1 or an integer >= 1", self.max_contact_points)
+        if not (isinstance(self.collide_pairs, int) and 0 <= self.collide_pairs <= self.geoms_per_port):
+            fail("collide_pairs", f"an integer in [0, geoms_per_port = {self.geoms_per_port}]", self.collide_pairs)
+        if self.collide_pairs and (self.pins or self.max_contact_points != -1):
+            fail("collide_pairs", "0 with pins or max_contact_points (it sizes the contacts itself)", self.collide_pairs)
         if self.cone not in ("pyramidal", "elliptic"):
             fail("cone", '"pyramidal" or "elliptic"', self.cone)
         if not isinstance(self.pins, tuple) or not all(isinstance(x, (int, float)) and math.isfinite(x)
@@ -418,8 +425,11 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
         f' iterations="{config.solver_iterations}" ls_iterations="{config.line_search_iterations}"/>',
         '  <size memory="4M"/>',
     ]
-    if config.max_contact_points > 0:
-        lines += ['  <custom>', f'    <numeric name="max_contact_points" data="{config.max_contact_points}"/>',
+    # MJX sizes its contact (and constraint) arrays by this; C MuJoCo ignores it. With `collide_pairs` the
+    # culled step fills them with the nearest boxes' points (`envs.contact`).
+    max_contact_points = 4 * config.collide_pairs if config.collide_pairs else config.max_contact_points
+    if max_contact_points > 0:
+        lines += ['  <custom>', f'    <numeric name="max_contact_points" data="{max_contact_points}"/>',
                   '  </custom>']
     lines += [
         '  <visual><global offwidth="640" offheight="480"/></visual>',
