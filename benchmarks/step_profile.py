@@ -8,7 +8,8 @@ each phase of MJX's step is jitted and vmapped alone on the same data and timed:
 * `constraint`: constraint assembly (`make_constraint`: Jacobians, pyramidal rows);
 * `velocity+actuation`: `fwd_velocity`, `fwd_actuation`, `fwd_acceleration`, sensors;
 * `solve`: the constraint solver (Newton, its line search);
-* `mjx.step`: the whole physics step (the baseline the phases are a share of);
+* `mjx.step`: the whole physics step as the environment takes it (`InsertionEnv.physics_step`: `mjx.step`, or
+  the culled step with `--collide-pairs`), the baseline the phases are a share of;
 * `shield`: `shield_step` alone on the same batch;
 * `env.step`: one control sample as the rollout runs it (shield, admittance, 4 physics substeps).
 
@@ -58,6 +59,8 @@ def contact_states(env, batch: int, settle_steps: int):
 def phases(env, states, repeats):
     from mujoco.mjx._src import collision_driver, constraint, forward, smooth, solver, sensor
 
+    from envs import contact
+
     models = jax.vmap(env.model)(states.params)
     data = states.data
 
@@ -76,18 +79,20 @@ def phases(env, states, repeats):
         return forward.fwd_acceleration(m, d)
 
     vm = lambda fn: jax.jit(jax.vmap(fn))  # noqa: E731
+    pairs = env.config.scene.collide_pairs
+    collide = (collision_driver.collision if pairs == 0 else
+               lambda m, d: contact._collision(m, d, env.index.peg_geom, pairs))  # what the environment's step runs
     d1 = vm(kinematics)(models, data)
-    d2 = vm(collision_driver.collision)(models, d1)
+    d2 = vm(collide)(models, d1)
     d3 = vm(constraint.make_constraint)(models, d2)
     d4 = vm(rest)(models, d3)
-    from mujoco import mjx
     result = {
         "kinematics": _time(vm(kinematics), models, data, repeats=repeats),
-        "collision": _time(vm(collision_driver.collision), models, d1, repeats=repeats),
+        "collision": _time(vm(collide), models, d1, repeats=repeats),
         "constraint": _time(vm(constraint.make_constraint), models, d2, repeats=repeats),
         "velocity+actuation": _time(vm(rest), models, d3, repeats=repeats),
         "solve": _time(vm(solver.solve), models, d4, repeats=repeats),
-        "mjx.step": _time(vm(mjx.step), models, data, repeats=repeats),
+        "mjx.step": _time(vm(env.physics_step), models, data, repeats=repeats),
         "ncon": int(np.asarray(d2._impl.contact.dist).shape[-1]),
         "nefc": int(np.asarray(d3._impl.efc_J).shape[-2]),
         "active_contacts_mean": float(np.mean(np.sum(np.asarray(d2._impl.contact.dist) < 0, axis=-1))),
@@ -127,12 +132,16 @@ def main(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--settle-steps", type=int, default=300, help="control samples before timing (in the port by then)")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--collide-pairs", type=int, default=0, help="SceneConfig.collide_pairs (0: every pair)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
 
-    from envs.insertion import EnvConfig, InsertionEnv
+    import dataclasses
 
-    env = InsertionEnv(EnvConfig())
+    from envs.insertion import EnvConfig, InsertionEnv
+    from envs.scene import SceneConfig
+
+    env = InsertionEnv(EnvConfig(scene=dataclasses.replace(SceneConfig(), collide_pairs=args.collide_pairs)))
     info = dict(backend=jax.default_backend(), device=jax.devices()[0].device_kind, jax=jax.__version__,
                 date=time.strftime("%Y-%m-%d"))
     print(json.dumps(info), flush=True)

@@ -309,6 +309,11 @@ class InsertionEnv:
         """The instance's MJX model with the collider on port `active` (default the target)."""
         return instance_model(self.base_model, self.config.scene, self.index, params, active)
 
+    def physics_step(self, model, data):
+        """One physics step of the scene as the environment takes it: `mjx.step`, or with
+        `SceneConfig.collide_pairs` the culled step of `envs.contact` (C MuJoCo's twin is `mujoco.mj_step`)."""
+        return contact.step(model, data, self.index.peg_geom, self.config.scene.collide_pairs)
+
     def believed_ports(self, params: TaskParams):
         return params.port_pos + params.belief_error
 
@@ -523,7 +528,7 @@ class InsertionEnv:
         def substep(carry, substep_key):
             data, sensor, overflow = carry
             data = data.replace(ctrl=command, mocap_pos=self.mocap_positions(params, data.time, active).astype(dtype))
-            data = contact.step(model, data, peg, pairs)
+            data = self.physics_step(model, data)
             if pairs:  # data's geom poses are those its collision used (kinematics runs before the integration)
                 overflow = overflow + (contact.unchecked_boxes(model, data, peg, boxes, pairs) > 0).astype(jnp.int32)
             raw = self._raw_sensor(data) + bias + noise_std * jax.random.normal(substep_key, (6,), dtype)

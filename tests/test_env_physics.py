@@ -61,8 +61,9 @@ def env():
 
 @pytest.fixture(scope="module")
 def mjx_step(env):
-    """`jax.jit(mjx.step)`, compiled once for the scene (every instance model has the same structure)."""
-    step = jax.jit(mjx.step)
+    """The environment's physics step (`mjx.step`, or the culled step of `envs.contact` where the scene sets
+    `collide_pairs`), jitted once for the scene (every instance model has the same structure)."""
+    step = jax.jit(env.physics_step)
     model, c_model = instance(env, 0.0006, 0.0007, RUBBER)
     jax.block_until_ready(step(model, to_mjx(c_model, mujoco.MjData(c_model))))
     return step
