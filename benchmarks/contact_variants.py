@@ -40,6 +40,7 @@ BUILT_IN = {
     "mcp16": dict(max_contact_points=16),
     "mcp24": dict(max_contact_points=24),
     "elliptic": dict(cone="elliptic"),
+    "all_pairs": dict(collide_pairs=0),
     "pairs8": dict(collide_pairs=8),
     "pairs6": dict(collide_pairs=6),
     "pairs4": dict(collide_pairs=4),

@@ -79,7 +79,7 @@ def phases(env, states, repeats):
         return forward.fwd_acceleration(m, d)
 
     vm = lambda fn: jax.jit(jax.vmap(fn))  # noqa: E731
-    pairs = env.config.scene.collide_pairs
+    pairs = env.config.scene.pairs_collided
     collide = (collision_driver.collision if pairs == 0 else
                lambda m, d: contact._collision(m, d, env.index.peg_geom, pairs))  # what the environment's step runs
     d1 = vm(kinematics)(models, data)
@@ -132,7 +132,8 @@ def main(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--settle-steps", type=int, default=300, help="control samples before timing (in the port by then)")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--collide-pairs", type=int, default=0, help="SceneConfig.collide_pairs (0: every pair)")
+    parser.add_argument("--collide-pairs", type=int, default=-1,
+                        help="SceneConfig.collide_pairs (0: every pair; -1: the scene's default)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
 

@@ -312,7 +312,7 @@ class InsertionEnv:
     def physics_step(self, model, data):
         """One physics step of the scene as the environment takes it: `mjx.step`, or with
         `SceneConfig.collide_pairs` the culled step of `envs.contact` (C MuJoCo's twin is `mujoco.mj_step`)."""
-        return contact.step(model, data, self.index.peg_geom, self.config.scene.collide_pairs)
+        return contact.step(model, data, self.index.peg_geom, self.config.scene.pairs_collided)
 
     def believed_ports(self, params: TaskParams):
         return params.port_pos + params.belief_error
@@ -386,7 +386,7 @@ class InsertionEnv:
         data = mjx.make_data(model)
         data = data.replace(qpos=data.qpos.at[:6].set(start), ctrl=start,
                             mocap_pos=self.mocap_positions(params, 0.0, active).astype(dtype))
-        data = contact.forward(model, data, self.index.peg_geom, cfg.scene.collide_pairs)
+        data = contact.forward(model, data, self.index.peg_geom, cfg.scene.pairs_collided)
         tare = self._raw_sensor(data) + params.sensor_bias.astype(dtype)
         shield = shield_init(cfg.shield, dtype)
         zeros6 = jnp.zeros(6, dtype)
@@ -522,7 +522,7 @@ class InsertionEnv:
         noise_std = jnp.asarray(cfg.sensor_noise, dtype)
         bias = params.sensor_bias.astype(dtype)
 
-        pairs, peg = cfg.scene.collide_pairs, self.index.peg_geom
+        pairs, peg = cfg.scene.pairs_collided, self.index.peg_geom
         boxes = tuple(range(self.index.collider_geom_start, self.index.collider_geom_start + self.index.geoms_per_port))
 
         def substep(carry, substep_key):

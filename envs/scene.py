@@ -90,6 +90,13 @@ MATERIALS = MATERIALS + (EV_INLET,)
 EV_MATERIAL = len(CONNECTOR_MATERIALS)  # the EV gun's index into MATERIALS
 MATERIAL_NAMES = tuple(m.name for m in MATERIALS)
 
+# The culled contact step's default k (`SceneConfig.collide_pairs`, `envs.contact`): on the seeded nominal (48)
+# and oracle (24) trials of benchmarks/contact_variants.py no substep had more than 6 of the chamfered port's 13
+# boxes within the face-axis test of the connector (so it computed what every pair computes), while with k = 4,
+# 14 of the 24 oracle trials had substeps with more; at 6 a rollout ran 1.98x every pair's rate (BENCHMARKS.md,
+# "Contact work on the CPU").
+AUTO_COLLIDE_PAIRS = 6
+
 HOME_TIP_HEIGHT_M = 0.03  # the carrier's origin (connector tip) at zero joint position, above the port tops
 
 PORT_COLOURS = ((0.85, 0.20, 0.15, 1.0), (0.15, 0.45, 0.85, 1.0), (0.20, 0.70, 0.25, 1.0),
@@ -117,8 +124,9 @@ class SceneConfig:
     line_search_iterations: int = 6
     max_contact_points: int = -1  # MJX: keep only the deepest N contacts (-1: all)
     # MJX: collide the connector with only the k collider boxes nearest it (`envs.contact`; 0: every pair, MJX's
-    # own driver). Exact while at most k boxes can touch (`Outcome.contact_overflow` counts the substeps that broke it).
-    collide_pairs: int = 0
+    # own driver). Exact while at most k boxes can touch (`Outcome.contact_overflow` counts the substeps that broke
+    # it). -1: `AUTO_COLLIDE_PAIRS` where the scene allows it (no pins, no max_contact_points, more boxes), else 0.
+    collide_pairs: int = -1
     cone: str = "pyramidal"  # friction cone: "pyramidal" (4 rows per condim-3 contact) or "elliptic" (3 rows)
     # Pins (the EV charging gun, `EV_GUN_SCENE`): x offsets of square pins on the connector's front face, on a
     # line along x through its axis; () is the plain box peg. With pins the tip (TCP) is at the pins' tips,
@@ -160,10 +168,12 @@ class SceneConfig:
         if not (isinstance(self.max_contact_points, int) and (self.max_contact_points == -1
                                                               or self.max_contact_points >= 1)):
             fail("max_contact_points", "-1 or an integer >= 1", self.max_contact_points)
-        if not (isinstance(self.collide_pairs, int) and 0 <= self.collide_pairs <= self.geoms_per_port):
-            fail("collide_pairs", f"an integer in [0, geoms_per_port = {self.geoms_per_port}]", self.collide_pairs)
-        if self.collide_pairs and (self.pins or self.max_contact_points != -1):
-            fail("collide_pairs", "0 with pins or max_contact_points (it sizes the contacts itself)", self.collide_pairs)
+        if not (isinstance(self.collide_pairs, int) and -1 <= self.collide_pairs <= self.geoms_per_port):
+            fail("collide_pairs", f"-1 (auto) or an integer in [0, geoms_per_port = {self.geoms_per_port}]",
+                 self.collide_pairs)
+        if self.collide_pairs > 0 and (self.pins or self.max_contact_points != -1):
+            fail("collide_pairs", "0 or -1 with pins or max_contact_points (it sizes the contacts itself)",
+                 self.collide_pairs)
         if self.cone not in ("pyramidal", "elliptic"):
             fail("cone", '"pyramidal" or "elliptic"', self.cone)
         if not isinstance(self.pins, tuple) or not all(isinstance(x, (int, float)) and math.isfinite(x)
@@ -195,6 +205,15 @@ class SceneConfig:
     def geoms_per_port(self) -> int:
         floor = len(self.pins) + 4 if self.pins else 1  # a pin plate: 2 strips, a segment per gap, a bottom
         return 4 + floor + (8 if self.chamfered else 0)
+
+    @property
+    def pairs_collided(self) -> int:
+        """The k of `collide_pairs` that the step uses (0: every pair, through MJX's own collision driver)."""
+        if self.collide_pairs >= 0:
+            return self.collide_pairs
+        if self.pins or self.max_contact_points != -1 or self.geoms_per_port <= AUTO_COLLIDE_PAIRS:
+            return 0
+        return AUTO_COLLIDE_PAIRS
 
     @property
     def pin_hole_half_m(self) -> float:
@@ -427,7 +446,7 @@ def build_mjcf(config: SceneConfig, *, clearance_m: float = 0.0004, hole_depth_m
     ]
     # MJX sizes its contact (and constraint) arrays by this; C MuJoCo ignores it. With `collide_pairs` the
     # culled step fills them with the nearest boxes' points (`envs.contact`).
-    max_contact_points = 4 * config.collide_pairs if config.collide_pairs else config.max_contact_points
+    max_contact_points = 4 * config.pairs_collided if config.pairs_collided else config.max_contact_points
     if max_contact_points > 0:
         lines += ['  <custom>', f'    <numeric name="max_contact_points" data="{max_contact_points}"/>',
                   '  </custom>']

@@ -97,7 +97,7 @@ def pressed_states(c_model, start, target, steps=60):
 
 @pytest.fixture(scope="module")
 def envs():
-    full = InsertionEnv()
+    full = InsertionEnv(EnvConfig(scene=SceneConfig(collide_pairs=0)))
     culled = InsertionEnv(EnvConfig(scene=SceneConfig(collide_pairs=PAIRS)))
     return full, culled
 
@@ -113,7 +113,7 @@ def test_culled_step_matches_mjx_step_over_every_pair_in_contact(envs, case):
     boxes = tuple(range(culled.index.collider_geom_start, culled.index.collider_geom_start + culled.index.geoms_per_port))
     full_step = jax.jit(mjx.step)
     culled_step = jax.jit(lambda m, d: contact.step(m, d, peg, PAIRS))
-    unchecked = jax.jit(lambda m, d: contact.unchecked_boxes(m, d, peg, boxes, PAIRS))
+    unchecked = jax.jit(lambda m, d, k: contact.unchecked_boxes(m, d, peg, boxes, k), static_argnums=2)
     in_contact = 0
     for state in pressed_states(c_full, start, target):
         a = full_step(full.model(params), mjx.put_data(c_full, state))
@@ -121,12 +121,24 @@ def test_culled_step_matches_mjx_step_over_every_pair_in_contact(envs, case):
         active = int(np.sum(np.asarray(a._impl.contact.dist) < 0))
         in_contact += active > 0
         assert int(np.sum(np.asarray(b._impl.contact.dist) < 0)) == active
-        assert int(unchecked(culled.model(params), b)) == 0
+        assert int(unchecked(culled.model(params), b, PAIRS)) == 0
+        if case == "rim":  # beside the hole, off both axes: an upper wall and a bevel on each side are near
+            assert int(unchecked(culled.model(params), b, 1)) >= 1  # so the counter fires for a k too small
         np.testing.assert_allclose(np.asarray(b.qpos), np.asarray(a.qpos), atol=1e-8, rtol=0)
         np.testing.assert_allclose(np.asarray(b.qvel), np.asarray(a.qvel), atol=1e-5, rtol=0)
         press = np.abs(np.asarray(a.sensordata[:3])).max()
         np.testing.assert_allclose(np.asarray(b.sensordata), np.asarray(a.sensordata), atol=1e-4 * press + 1e-4, rtol=0)
     assert in_contact >= 3, f"{case}: the press never touched"
+
+
+def test_the_culled_step_is_the_default_only_where_the_scene_allows_it():
+    from envs.scene import AUTO_COLLIDE_PAIRS, EV_GUN_SCENE
+
+    assert SceneConfig().pairs_collided == AUTO_COLLIDE_PAIRS
+    assert SceneConfig(collide_pairs=0).pairs_collided == 0
+    assert SceneConfig(chamfered=False).pairs_collided == 0  # 5 boxes: nothing to leave out
+    assert EV_GUN_SCENE.pairs_collided == 0  # the pins' pairs go through MJX's own driver
+    assert SceneConfig(max_contact_points=8).pairs_collided == 0
 
 
 def test_scene_refuses_collide_pairs_it_cannot_honour():
