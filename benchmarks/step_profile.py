@@ -15,7 +15,7 @@ each phase of MJX's step is jitted and vmapped alone on the same data and timed:
 
 Every figure is a share of `mjx.step` (or of `env.step`) measured in the same run on the same device.
 
-    python benchmarks/step_profile.py --batches 1024 16384 --json out.json
+    python benchmarks/step_profile.py --batches 1024 16384 --collide-pairs 0 -1 --json out.json
 """
 
 from __future__ import annotations
@@ -132,8 +132,8 @@ def main(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--settle-steps", type=int, default=300, help="control samples before timing (in the port by then)")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--collide-pairs", type=int, default=-1,
-                        help="SceneConfig.collide_pairs (0: every pair; -1: the scene's default)")
+    parser.add_argument("--collide-pairs", type=int, nargs="+", default=[-1],
+                        help="SceneConfig.collide_pairs, each profiled in turn (0: every pair; -1: the scene's default)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
 
@@ -142,21 +142,23 @@ def main(argv=None):
     from envs.insertion import EnvConfig, InsertionEnv
     from envs.scene import SceneConfig
 
-    env = InsertionEnv(EnvConfig(scene=dataclasses.replace(SceneConfig(), collide_pairs=args.collide_pairs)))
     info = dict(backend=jax.default_backend(), device=jax.devices()[0].device_kind, jax=jax.__version__,
                 date=time.strftime("%Y-%m-%d"))
     print(json.dumps(info), flush=True)
     rows = []
-    for batch in args.batches:
+    for pairs, batch in [(p, b) for p in args.collide_pairs for b in args.batches]:
+        env = InsertionEnv(EnvConfig(scene=dataclasses.replace(SceneConfig(), collide_pairs=pairs)))
         states = contact_states(env, batch, args.settle_steps)
-        row = dict(batch=batch, **phases(env, states, args.repeats), **env_and_shield(env, states, args.repeats))
+        row = dict(batch=batch, pairs_collided=env.config.scene.pairs_collided, **phases(env, states, args.repeats),
+                   **env_and_shield(env, states, args.repeats))
         step = row["mjx.step"]
         shares = {k: row[k] / step for k in ("kinematics", "collision", "constraint", "velocity+actuation", "solve")}
         row["shares_of_mjx_step"] = shares
         row["physics_share_of_env_step"] = env.config.substeps * step / row["env.step"]
         row["shield_share_of_env_step"] = row["shield"] / row["env.step"]
         rows.append(row)
-        print(f"batch {batch}: mjx.step {step * 1e3:.3f} ms ({batch / step:.3g} physics steps/s), env.step "
+        print(f"pairs collided {row['pairs_collided'] or 'all'}, batch {batch}: mjx.step {step * 1e3:.3f} ms "
+              f"({batch / step:.3g} physics steps/s), env.step "
               f"{row['env.step'] * 1e3:.3f} ms; shares of mjx.step: "
               + ", ".join(f"{k} {v:.2f}" for k, v in shares.items())
               + f"; 4 substeps = {row['physics_share_of_env_step']:.2f} of env.step, shield "
