@@ -14,7 +14,13 @@ For each variant (a set of `envs.scene.SceneConfig` changes; "current" is the sc
 "current" runs first and again last, so the drift of a loaded machine between the two bounds what a ratio
 means. Variants are `name` (a built-in below) or `name:field=value,...` (SceneConfig fields).
 
-    python benchmarks/contact_variants.py --variants current ls3 iter2 mcp16 elliptic current --json out.json
+`--interleave R` measures speed only, for a machine whose load drifts: every variant's rollout of `--batch`
+easy instances x `--steps` samples (as `env_throughput.py` runs it) is compiled first, then timed once per
+round, variant after variant, for R rounds; each round's ratio to the first variant is taken within the
+round (seconds apart), and the median over rounds is reported with its range.
+
+    python benchmarks/contact_variants.py --variants all_pairs current ls3 iter2 mcp16 elliptic all_pairs
+    python benchmarks/contact_variants.py --interleave 5 --batch 256 --steps 100 --variants all_pairs current
 """
 
 from __future__ import annotations
@@ -137,25 +143,72 @@ def run_variant(changes: dict, args) -> dict:
     return result
 
 
+def interleaved(variants, args) -> list:
+    from envs.insertion import EnvConfig, InsertionEnv
+    from envs.nominal import nominal_source
+    from envs.rollout import make_batch_rollout
+    from envs.scene import SceneConfig
+    from envs.tasks import sample_tasks
+
+    runs = []
+    for name, changes in variants:
+        env = InsertionEnv(EnvConfig(scene=dataclasses.replace(SceneConfig(), **changes)))
+        params = sample_tasks(jax.random.key(1), args.batch, env.config.scene, "easy")
+        keys = jax.random.split(jax.random.key(2), args.batch)
+        rollout = make_batch_rollout(env, nominal_source(), num_steps=args.steps)
+        start = time.perf_counter()
+        jax.block_until_ready(rollout(params, keys))
+        print(f"{name}: compiled and ran once in {time.perf_counter() - start:.0f} s "
+              f"(pairs collided {env.config.scene.pairs_collided or 'all'})", flush=True)
+        runs.append((name, changes, lambda r=rollout, p=params, k=keys: jax.block_until_ready(r(p, k)),
+                     args.batch * args.steps * env.config.substeps))
+    seconds = np.zeros((args.interleave, len(runs)))
+    for round_ in range(args.interleave):
+        for i, (_, _, run, _) in enumerate(runs):
+            start = time.perf_counter()
+            run()
+            seconds[round_, i] = time.perf_counter() - start
+        print(f"round {round_}: " + ", ".join(f"{runs[i][0]} {seconds[round_, i]:.1f} s" for i in range(len(runs))),
+              flush=True)
+    rows = []
+    for i, (name, changes, _, steps) in enumerate(runs):
+        ratio = seconds[:, 0] / seconds[:, i]  # > 1: faster than the first variant in the same round
+        rows.append(dict(name=name, changes=changes, physics_steps_per_s=float(steps / np.median(seconds[:, i])),
+                         ratio=float(np.median(ratio)), ratio_min=float(ratio.min()), ratio_max=float(ratio.max()),
+                         seconds=seconds[:, i].tolist()))
+        print(f"{name:12s} {json.dumps(changes):48s} {rows[-1]['physics_steps_per_s']:.3g} steps/s (median), "
+              f"x{rows[-1]['ratio']:.2f} [{rows[-1]['ratio_min']:.2f}, {rows[-1]['ratio_max']:.2f}] over "
+              f"{args.interleave} rounds", flush=True)
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="+", default=["current", "ls3", "iter2", "mcp16", "elliptic", "current"])
     parser.add_argument("--trials", type=int, default=16, help="nominal-source trials per difficulty")
     parser.add_argument("--oracle-trials", type=int, default=8, help="oracle trials per family (0: none)")
     parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--interleave", type=int, default=0, help="speed only: rounds of interleaved timings")
+    parser.add_argument("--batch", type=int, default=256, help="--interleave: easy instances per rollout")
+    parser.add_argument("--steps", type=int, default=100, help="--interleave: control samples per rollout")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if args.trials < 1 or args.oracle_trials < 0:
         parser.error("--trials must be >= 1 and --oracle-trials >= 0")
     variants = [parse_variant(v) for v in args.variants]
-    if variants[0][1]:
-        parser.error("the first variant must be the current scene (no changes): the ratios are against it")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     info = dict(backend=jax.default_backend(), device=jax.devices()[0].device_kind,
                 cpu=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), jax=jax.__version__,
                 date=time.strftime("%Y-%m-%d %H:%M"), commit=commit, trials_per_difficulty=args.trials,
                 oracle_trials_per_family=args.oracle_trials, load_average=os.getloadavg())
     print(json.dumps(info), flush=True)
+    if args.interleave:
+        rows = interleaved(variants, args)
+        if args.json:
+            with open(args.json, "w") as handle:
+                json.dump(dict(info=info, interleave=args.interleave, batch=args.batch, steps=args.steps, rows=rows),
+                          handle, indent=2)
+        return
     results, base = [], None
     for name, changes in variants:
         result = run_variant(changes, args)
