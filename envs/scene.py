@@ -21,7 +21,9 @@ The scene, in metres, z up, the insertion direction -z:
   with that port's geometry, on the port nearest the connector (`envs.insertion`). Ports stand at least two
   block widths apart, so the connector can touch at most one of them, and it changes ports only where it is
   far from both: the physics is that of every port colliding, at the cost of one (52 box-box contact slots,
-  not 52 per port). MJX collides box-box well; it has no cylinder-box pair, so every collision geom is a box.
+  not 52 per port; by default the step collides only the 6 of its 13 boxes nearest the connector,
+  `collide_pairs` and `envs.contact`, exact while no other box can touch). MJX collides box-box well; it has
+  no cylinder-box pair, so every collision geom is a box.
 
 Two cameras (`camera_mounts`): `overview`, fixed in the world in front of the port line, framing every
 port with a margin for fixture shifts; `wrist`, on the carrier, looking past the connector at the mouth
