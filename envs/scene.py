@@ -95,8 +95,8 @@ MATERIAL_NAMES = tuple(m.name for m in MATERIALS)
 # The culled contact step's default k (`SceneConfig.collide_pairs`, `envs.contact`): on the seeded nominal (48)
 # and oracle (24) trials of benchmarks/contact_variants.py no substep had more than 6 of the chamfered port's 13
 # boxes within the face-axis test of the connector (so it computed what every pair computes), while with k = 4,
-# 14 of the 24 oracle trials had substeps with more; at 6 a rollout ran 1.98x every pair's rate (BENCHMARKS.md,
-# "Contact work on the CPU").
+# 14 of the 24 oracle trials had substeps with more; at 6 a rollout ran 1.68x every pair's rate on the CPU
+# (interleaved; BENCHMARKS.md, "Contact work on the CPU").
 AUTO_COLLIDE_PAIRS = 6
 
 HOME_TIP_HEIGHT_M = 0.03  # the carrier's origin (connector tip) at zero joint position, above the port tops
