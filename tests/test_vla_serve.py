@@ -433,6 +433,7 @@ def test_paco_robot_run_vla_on_the_twin_gives_the_paco_vla_row_of_table_4(tmp_pa
         common = ["run", "--robot", "twin", "--direct", "--realtime", "--cameras", "--camera-size", "160x120",
                   "--camera-mounts", str(mounts), "--trials", "1", "--max-overruns", "10000", "--out", str(tmp_path)]
         assert robot_cli.main(common + ["--method", "paco-vla", "--vla", url, "--instruction", INSTRUCTION]) == 0
+        vla_trial, = sorted((tmp_path / "trials").rglob("*.trial"))
         assert robot_cli.main(common + ["--method", "oracle"]) == 0
     finally:
         server.terminate()
@@ -440,6 +441,25 @@ def test_paco_robot_run_vla_on_the_twin_gives_the_paco_vla_row_of_table_4(tmp_pa
     table = build_table4(tmp_path / "trials")
     labels = [row[0] for row in table.rows]
     assert "PaCo-VLA (remote)" in labels and "Oracle script (privileged)" in labels, labels
+    # the learned model's trial replays: both videos on the F/T clock, in one rerun recording with the trace
+    from hardware import trial_view
+    from hardware.recorder import read_trial
+    from hardware.video import read_trial_cameras
+
+    trial = read_trial(vla_trial)
+    assert trial.header["method"].startswith("paco-vla"), trial.header["method"]
+    streams = read_trial_cameras(vla_trial, trial.header)
+    time_s = trial.samples["time_s"]
+    assert set(streams) == {"wrist", "external"}
+    for stream in streams.values():
+        stamps = stream.meta["stamp_s"]
+        assert not stream.cut and stream.num_frames >= 10
+        # real time: the cameras run on their own threads on the loop's clock, from the reset to the close
+        assert abs(stamps[0] - time_s[0]) < 0.1 and abs(stamps[-1] - time_s[-1]) < 0.1
+        assert abs(np.median(np.diff(stamps)) - 1 / 30) < 2e-3
+    summary = trial_view.record_trial_view(vla_trial, tmp_path / "vla_trial.rrd")
+    assert summary["frames"] == {role: stream.num_frames for role, stream in streams.items()}
+    assert summary["samples"] == trial.num_samples and (tmp_path / "vla_trial.rrd").stat().st_size > 10_000
 
 
 def test_paco_vla_is_a_method_only_a_server_runs_and_its_options_are_checked(tmp_path, capsys):
