@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="paco train", description="Train and test the direct learned-action "
                                      "policies (OpenVLA action tokens, Diffusion Policy, ACT, Octo).")
     commands = parser.add_subparsers(dest="command", required=True)
-    train = commands.add_parser("train", help="train one policy on demonstration shards")
+    # `paco train dp ...` reaches here as `train dp ...`: its usage line is that of `paco train`
+    train = commands.add_parser("train", prog="paco train", help="train one policy on demonstration shards")
     train.add_argument("policy", choices=POLICY_NAMES)
     train.add_argument("--data", nargs="+", required=True, type=_shard_or_demos, metavar="SHARD",
                        help="training shards, or a demonstrations directory (its train split)")
