@@ -33,6 +33,18 @@ ALLOWED_SKIPS = {
 _SKIPS: list = []
 
 
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the test: its tensors are tiny, and on a shared 2-core machine two OpenMP threads
+    spin against the other jobs."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def _allowed(nodeid: str) -> bool:
     return nodeid.split("[")[0] in ALLOWED_SKIPS
 

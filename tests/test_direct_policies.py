@@ -27,13 +27,7 @@ from proposals.direct.training import evaluate_action_error, train  # noqa: E402
 LEARNING_RATIO = 0.5  # held-out next-action MSE / mean-action predictor's MSE
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a shared 2-core machine two OpenMP threads spin against other jobs."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -31,13 +31,7 @@ from proposals.direct.synthetic import SyntheticTask, generate_episodes  # noqa:
 SHAPE = DataShape(views=2, image_height=32, image_width=32, proprio_dim=14, instruction_length=8, vocabulary_size=20)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: these tensors are tiny, and the CI machine runs other jobs beside the tests."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def random_window(shape: DataShape, batch: int, horizon: int, seed: int = 0) -> ObservationWindow:
