@@ -183,6 +183,7 @@ def test_shield_figure_rebuilds_every_applied_schedule_and_shows_the_three_proje
     assert counts["charged"] > 0
 
 
+@pytest.mark.slow  # the rebuild the shield figure draws from runs in CI in the shield figure's test
 def test_contract_sequences_rebuild_their_proposals():
     """Table 1 (top)'s dynamic sequences, rerun: the proposal rebuilt from each sequence's own stream, through
     the shield's projections and the recorded beta, reproduces every applied schedule; their adversarial

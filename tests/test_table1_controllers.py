@@ -193,6 +193,8 @@ def check_view_reruns_the_sweeps_trial(folder: Path, controller: str, instance: 
     assert f"wrote {path}" in printed and path.stat().st_size > 0
 
 
+@pytest.mark.slow  # ~200 s; `paco view`'s recording path runs in CI in tests/test_recording.py, its refusals in
+# tests/test_cli_view.py
 def test_paco_view_replays_one_sweep_trial_bit_for_bit_with_its_records(smoke, capsys):
     check_view_reruns_the_sweeps_trial(smoke[0], "oracle", 1, capsys)
 

@@ -105,6 +105,8 @@ def test_camera_rollouts_become_contract_rows_labelled_by_the_truth_and_the_orac
     assert np.ptp(arrays["overview_rgb"]) > 50 and np.ptp(arrays["wrist_depth"]) > 0.005
 
 
+@pytest.mark.slow  # ~190 s; in CI the learned source runs in the batched rollout in tests/test_table3.py (which
+# checks it never sees the truth) and tests/test_table1_controllers.py (its outcomes alone = inside the switch)
 def test_the_learned_source_runs_in_the_batched_rollout_without_the_truth(tmp_path):
     """A checkpoint trained a few steps at 32 x 32, run as the "paco-vla" source through
     envs.rollout.make_batch_rollout on family instances with the rollout camera: every observation it is
