@@ -24,10 +24,12 @@ from envs.tasks import TaskParams
 
 
 def rollout(env: InsertionEnv, params: TaskParams, key, source: ProposalSource, *, num_steps: int | None = None,
-            record: bool = True, settings=None, record_frames: bool = False):
+            record: bool = True, settings=None, record_frames: bool = False, probe=None):
     """One trial, scanned: `(final state, per-sample SampleRecord or None, Outcome)`; with `record_frames`,
     a fourth value: the full `Observation` (the truth attached: the harness's record, never a source's) at
-    the first sample of each camera tick, stacked. vmap for a batch.
+    the first sample of each camera tick, stacked. vmap for a batch. `probe(sent)`, where given, is applied to
+    what the source sent each sample, and the per-sample value is `(record, probe(sent))` (the figures read
+    the proposals before the shield this way, on the very scan the sweep ran).
 
     With a camera (`EnvConfig.camera`) the scan is nested: the outer one renders both views once per camera
     tick, the inner one runs that tick's control samples with those frames in every observation (under
@@ -56,7 +58,8 @@ def rollout(env: InsertionEnv, params: TaskParams, key, source: ProposalSource, 
         observation = for_source(source, observed(state, frames, frames_time))
         out, source_state = source.propose(observation, sample_key, source_state)
         state = env.step(state, out)
-        return (state, source_state, frames, frames_time), (state.last if record else None)
+        per_sample = state.last if record else None
+        return (state, source_state, frames, frames_time), (per_sample if probe is None else (per_sample, probe(out)))
 
     keys = jax.random.split(source_key, num_steps)
     carry = (state, source_state, frames, frames_time)

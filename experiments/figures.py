@@ -303,26 +303,18 @@ def select_contact_pair(per: dict) -> ContactPair:
 
 
 def probe_rollout(env, params, key, source, settings=None):
-    """`envs.rollout.rollout` (the same keys and order) that also returns what the source sent each sample:
-    `(records, proposed Schedule, present, route, outcome)`."""
-    import jax
+    """`envs.rollout.rollout` (the same scan, keys and camera ticks) that also returns what the source sent
+    each sample: `(records, proposed Schedule, present, route, outcome)`."""
+    from envs.interface import as_command
+    from envs.rollout import rollout
 
-    from envs.interface import as_command, for_source
-
-    reset_key, source_key = jax.random.split(key)
-    state = env.reset(params, reset_key)
-    source_state = source.init(for_source(source, env.observe(state)), settings)
-
-    def body(carry, sample_key):
-        state, source_state = carry
-        out, source_state = source.propose(for_source(source, env.observe(state)), sample_key, source_state)
+    def sent(out):
         command = as_command(out)
-        state = env.step(state, out)
-        return (state, source_state), (state.last, command.proposal.theta, command.proposal.present, command.route)
+        return command.proposal.theta, command.proposal.present, command.route
 
-    (state, _), (records, proposed, present, route) = jax.lax.scan(
-        body, (state, source_state), jax.random.split(source_key, env.config.max_steps))
-    return records, proposed, present, route, env.outcome(state)
+    _, (records, (proposed, present, route)), outcome = rollout(
+        env, params, key, source, num_steps=env.config.max_steps, settings=settings, probe=sent)
+    return records, proposed, present, route, outcome
 
 
 class Rerun(NamedTuple):
@@ -816,8 +808,10 @@ def visual_rollouts(folder, *, size: int = 64, family: str = VISUAL_FAMILY,
     tasks = trial_tasks(settings.seed, settings.trials, settings.env_config.scene)
     params = jax.tree.map(lambda leaf: jnp.asarray(leaf[np.asarray(instances)]), tasks)
     keys = trial_keys(settings.seed, instances)
-    index = jnp.full(len(instances), settings.controllers.index(controller), jnp.int32)
-    _, switch, _ = compiled_batch(settings.controllers, settings.env_config, False)
+    # the controller alone (its outcomes alone equal those inside the sweep's switch: tests): the panel's camera
+    # size is not the one a camera-reading member of the switch (the learned model) was trained on
+    index = jnp.zeros(len(instances), jnp.int32)
+    _, switch, _ = compiled_batch((controller,), settings.env_config, False)
     frames, times, done, outcome, period = _camera_batch(settings.env_config, switch, params, keys, index, size)
     rows = []
     for row, instance in enumerate(instances):
