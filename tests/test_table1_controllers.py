@@ -11,8 +11,6 @@ Compiles: the all-controller batch once in this process (shared by the smoke run
 import csv
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -23,6 +21,7 @@ import pytest
 
 from envs.families import FAMILY_SCENE
 from experiments import cli, controllers
+from tests.processes import kill_when_written
 from proposals import DISPLAY_NAMES, TABLE1_CONTROLLERS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -145,23 +144,9 @@ def test_a_stored_sweep_with_other_settings_is_refused_before_any_work(smoke, ca
 def test_a_sweep_killed_after_its_first_chunk_resumes_to_byte_identical_tables(smoke, tmp_path):
     reference, _ = smoke
     out = tmp_path / "killed"
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    process = subprocess.Popen([sys.executable, "-m", "experiments.cli", "run", "controllers", *RUN_OPTIONS,
-                                "--out", str(out)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL, start_new_session=True)
-    first = out / "table1_bottom" / "chunk-00000.npz"
-    try:
-        deadline = time.monotonic() + 400
-        while not first.exists():
-            assert process.poll() is None, "the sweep ended before writing a chunk"
-            assert time.monotonic() < deadline, "no chunk file within 400 s"
-            time.sleep(0.02)
-        os.kill(process.pid, signal.SIGKILL)
-    finally:
-        if process.poll() is None:
-            os.kill(process.pid, signal.SIGKILL)
-        process.wait()
-    assert process.returncode == -signal.SIGKILL
+    kill_when_written([sys.executable, "-m", "experiments.cli", "run", "controllers", *RUN_OPTIONS, "--out", str(out)],
+                      out / "table1_bottom" / "chunk-00000.npz", cwd=REPO, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                      timeout_s=400)
     finished = sorted(p.name for p in (out / "table1_bottom").glob("chunk-*.npz"))
     assert "chunk-00002.npz" not in finished and not (out / "table1_bottom.csv").exists()
     assert run_cli(["run", "controllers", *RUN_OPTIONS, "--out", str(out)]) == 0

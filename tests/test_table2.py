@@ -13,10 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -36,6 +33,7 @@ from paco_jax.types import Schedule, ShieldInput
 from proposals.counterfactual import (CounterfactualSettings, ParseSettings, counterfactual_source,
                                       ideal_parse_source, perturbed_observation)
 from proposals.random_proposal import random_source
+from tests.processes import kill_when_written
 from proposals.sentence_embeddings import CACHE_ENVIRONMENT, PROBE_CACHE, MissingEmbeddingsError, SentenceEmbeddings
 
 REPO = Path(__file__).resolve().parents[1]
@@ -386,22 +384,8 @@ def test_a_table2_sweep_killed_after_its_first_chunk_resumes_to_byte_identical_t
     out = tmp_path / "killed"
     code = ("import sys; from experiments import table2; "
             f"table2.run(table2.Table2Settings(**{SMOKE!r}), sys.argv[1], progress=False)")
-    process = subprocess.Popen([sys.executable, "-c", code, str(out)], cwd=REPO,
-                               env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO)),
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    first = out / "table2" / "chunk-00000.npz"
-    try:
-        deadline = time.monotonic() + 600
-        while not first.exists():
-            assert process.poll() is None, "the sweep ended before writing a chunk"
-            assert time.monotonic() < deadline, "no chunk file within 600 s"
-            time.sleep(0.02)
-        os.kill(process.pid, signal.SIGKILL)
-    finally:
-        if process.poll() is None:
-            os.kill(process.pid, signal.SIGKILL)
-        process.wait()
-    assert process.returncode == -signal.SIGKILL
+    kill_when_written([sys.executable, "-c", code, str(out)], out / "table2" / "chunk-00000.npz", cwd=REPO,
+                      env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO)), timeout_s=600)
     assert not (out / "table2" / "chunk-00002.npz").exists() and not (out / "table2.csv").exists()
     table2.run(table2.Table2Settings(**SMOKE), out, progress=False)
     timing = json.loads((out / "table2" / "timing.json").read_text())
